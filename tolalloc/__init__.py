@@ -1,0 +1,32 @@
+"""tolalloc: Monte Carlo tolerance allocation for line-scan vision inspection machines.
+
+The Python API returns plain numpy arrays, pandas DataFrames and matplotlib
+figures::
+
+    import tolalloc
+    study = tolalloc.load_study("studies/line_scan_paper.toml")
+    tolalloc.sensitivity_table(study)          # the paper's Fig. 5, as a DataFrame
+    study.model.image_error(errors, points)    # exact model, mm and rad in
+"""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .errors import TolallocError
+from .evaluate import evaluate
+from .sensitivity import jacobian_px, sensitivity_table
+from .study import Study, load_study
+
+try:
+    __version__ = version("tolalloc")
+except PackageNotFoundError:  # running from a source tree
+    __version__ = "0+unknown"
+
+__all__ = [
+    "Study",
+    "TolallocError",
+    "evaluate",
+    "jacobian_px",
+    "load_study",
+    "sensitivity_table",
+    "__version__",
+]

@@ -1,0 +1,93 @@
+"""Typed, located access to a parsed TOML document: every failure names the
+file, the key and what was expected."""
+
+from __future__ import annotations
+
+import math
+
+from .errors import TolallocError
+
+_MISSING = object()
+
+
+def describe(value) -> str:
+    if isinstance(value, str):
+        return f"the string {value!r}"
+    if isinstance(value, dict):
+        return "a table"
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    return repr(value)
+
+
+class Reader:
+    """Reads values out of nested dicts on behalf of one file."""
+
+    def __init__(self, path):
+        self.path = str(path)
+
+    def fail(self, where: str, message: str):
+        raise TolallocError(message, self.path, where)
+
+    def keys(self, table: dict, allowed, where: str):
+        unknown = sorted(set(table) - set(allowed))
+        if unknown:
+            self.fail(where, f"unknown key {unknown[0]!r}; expected one of {sorted(allowed)}")
+
+    def table(self, parent: dict, key: str, where: str, default=_MISSING) -> dict:
+        value = parent.get(key, default)
+        if value is _MISSING:
+            self.fail(where, f"missing required table [{key}]")
+        if not isinstance(value, dict):
+            self.fail(where, f"expected a table, got {describe(value)}")
+        return value
+
+    def number(self, table: dict, key: str, where: str, default=_MISSING, check=None):
+        """A finite float; ``check`` is ``"positive"``, ``"nonnegative"`` or None."""
+        value = table.get(key, default)
+        loc = f"{where} {key}"
+        if value is _MISSING:
+            self.fail(loc, "missing required key")
+        return self.as_number(value, loc, check)
+
+    def as_number(self, value, loc: str, check=None) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(loc, f"expected a number, got {describe(value)}")
+        if not math.isfinite(value):
+            self.fail(loc, f"expected a finite number, got {value}")
+        if check == "positive" and value <= 0:
+            self.fail(loc, f"expected a positive number, got {value}")
+        if check == "nonnegative" and value < 0:
+            self.fail(loc, f"expected a number >= 0, got {value}")
+        return float(value)
+
+    def integer(self, table: dict, key: str, where: str, default=_MISSING, minimum=None) -> int:
+        value = table.get(key, default)
+        loc = f"{where} {key}"
+        if value is _MISSING:
+            self.fail(loc, "missing required key")
+        if isinstance(value, bool) or not isinstance(value, int):
+            self.fail(loc, f"expected an integer, got {describe(value)}")
+        if minimum is not None and value < minimum:
+            self.fail(loc, f"expected an integer >= {minimum}, got {value}")
+        return value
+
+    def numbers(self, table: dict, key: str, where: str, length: int, default=_MISSING):
+        value = table.get(key, default)
+        loc = f"{where} {key}"
+        if value is _MISSING:
+            self.fail(loc, "missing required key")
+        if not isinstance(value, list) or len(value) != length:
+            self.fail(loc, f"expected a list of {length} numbers, got {describe(value)}")
+        return tuple(self.as_number(v, f"{loc}[{i}]") for i, v in enumerate(value))
+
+    def string(self, table: dict, key: str, where: str, default=_MISSING, choices=None) -> str:
+        value = table.get(key, default)
+        loc = f"{where} {key}"
+        if value is _MISSING:
+            self.fail(loc, "missing required key")
+        if not isinstance(value, str):
+            self.fail(loc, f"expected a string, got {describe(value)}")
+        if choices is not None and value not in choices:
+            self.fail(loc, f"expected one of {sorted(choices)}, got {value!r}")
+        return value

@@ -1,0 +1,97 @@
+"""The ``tolalloc`` command: a thin layer over the Python API."""
+
+from __future__ import annotations
+
+import functools
+import json
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from .errors import TolallocError
+from .study import load_study
+
+app = typer.Typer(
+    help="Monte Carlo tolerance allocation for line-scan vision inspection machines.",
+    no_args_is_help=True,
+    pretty_exceptions_show_locals=False,
+    add_completion=False,
+)
+out = Console()
+err = Console(stderr=True)
+
+StudyArg = Annotated[Path, typer.Argument(help="Study file (TOML).", show_default=False)]
+JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON for scripting.")]
+
+
+def user_errors(fn):
+    """Turn a TolallocError into one clear line on stderr and exit code 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except TolallocError as exc:
+            err.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True, soft_wrap=True)
+            raise typer.Exit(2) from None
+
+    return wrapper
+
+
+def emit_json(obj) -> None:
+    sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False) + "\n")
+
+
+@app.command()
+@user_errors
+def sensitivity(study: StudyArg, as_json: JsonOpt = False):
+    """First-order sensitivity of each source, its largest value over the field and
+    its share of its group (linear or angular) per image direction (paper Fig. 5)."""
+    from .sensitivity import sensitivity_table
+
+    s = load_study(study)
+    df = sensitivity_table(s)
+    if as_json:
+        keys = ["name", "kind", "direction", "max_abs", "max_abs_px", "share_pct"]
+        emit_json(df[keys].to_dict(orient="records"))
+        return
+    for direction, part in df.groupby("direction", sort=False):
+        part = part[part.max_abs > 0].sort_values(["kind", "share_pct"], ascending=[False, False])
+        t = Table(title=f"{s.name}: image {direction} sensitivities, max over the field")
+        for col in ("source", "kind", "max |S|", "unit", "max |S| px", "px unit", "share %"):
+            t.add_column(col, justify="right" if "S" in col or "%" in col else "left")
+        for r in part.itertuples():
+            t.add_row(
+                r.name, r.kind, f"{r.max_abs:.5g}", r.max_abs_unit,
+                f"{r.max_abs_px:.4g}", r.px_unit, f"{r.share_pct:.1f}",
+            )
+        out.print(t)
+
+
+@app.command()
+@user_errors
+def evaluate(
+    study: StudyArg,
+    errors: Annotated[Path, typer.Option("--errors", help="CSV: a row per machine, columns by source.")],
+    points: Annotated[
+        Path | None, typer.Option("--points", help="CSV with x_mm, y_mm (default: the study's field).")
+    ] = None,
+    as_json: JsonOpt = False,
+):
+    """Exact image error of given machines (error vectors in drawing units)."""
+    from .evaluate import evaluate as run, read_errors, read_points
+
+    s = load_study(study)
+    df = run(s, read_errors(s, errors), read_points(points) if points is not None else None)
+    if as_json:
+        emit_json(df.to_dict(orient="records"))
+    else:
+        df.to_csv(sys.stdout, index=False, float_format="%.9g")
+
+
+def main():
+    app()

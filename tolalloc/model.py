@@ -1,0 +1,114 @@
+"""The error model: error vectors to image errors, exactly and to first order.
+
+Exact: full transforms (:mod:`tolalloc.chain`), the rail position where each
+object point crosses the camera's view plane, and the distorted projection.
+First order: the analytic Jacobian at zero error, built from the joints'
+generators rather than by differencing the exact model.
+
+Image errors follow paper eq. (12): ``x`` is the scan coordinate in object mm
+(the rail position of the crossing, signed so that the ideal image x equals
+the object x), ``y`` the along-line coordinate in image-plane mm.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .camera import LineScanCamera
+from .chain import Chain
+from .transforms import generator_action, invert
+
+
+def _as_points(points):
+    P = np.atleast_2d(np.asarray(points, dtype=float))
+    return np.column_stack([P[:, 0], P[:, 1], np.zeros(len(P))])
+
+
+class ErrorModel:
+    """Image error of a line-scan machine as a function of its error sources.
+
+    Parameters
+    ----------
+    chain : Chain
+    camera : LineScanCamera
+    """
+
+    def __init__(self, chain: Chain, camera: LineScanCamera):
+        self.chain = chain
+        self.camera = camera
+        self.sources = chain.sources
+        M, d = chain.object2camera_affine(np.zeros((1, len(self.sources))))
+        self._d_nominal = d[0]
+        # Camera x of the object origin at q = 0: fixes where image x = object x.
+        self._x_origin = M[0, 0, 3]
+
+    def camera_points(self, errors, points):
+        """Camera-frame coordinates of object points at their view-plane crossing.
+
+        Parameters
+        ----------
+        errors : array_like, shape (n, S)
+            Error vectors in mm and rad, in :attr:`sources` order.
+        points : array_like, shape (m, 2)
+            Object points ``(x, y)`` in mm, on the object's z = 0 plane.
+
+        Returns
+        -------
+        q : ndarray, shape (n, m)
+            Rail position at the crossing, mm.
+        y_c, z_c : ndarray, shape (n, m)
+            Camera-frame coordinates there, mm.
+        """
+        M, d = self.chain.object2camera_affine(errors)
+        P = _as_points(points)
+        R = M[:, :3, :3]
+        # Only the camera x row is needed to locate the crossing.
+        x0 = np.einsum("mj,nj->nm", P, R[:, 0]) + M[:, None, 0, 3]
+        q = -x0 / d[:, None, 0]
+        y_c = np.einsum("mj,nj->nm", P, R[:, 1]) + M[:, None, 1, 3] + q * d[:, None, 1]
+        z_c = np.einsum("mj,nj->nm", P, R[:, 2]) + M[:, None, 2, 3] + q * d[:, None, 2]
+        return q, y_c, z_c
+
+    def image(self, errors, points):
+        """Image coordinates ``(x_mm, y_mm)``, each (n, m): x object mm, y image mm."""
+        q, y_c, z_c = self.camera_points(errors, points)
+        x_img = -q * self._d_nominal[0] - self._x_origin
+        return x_img, self.camera.project(y_c, z_c)
+
+    def image_error(self, errors, points):
+        """Exact image error ``(err_x_mm, err_y_mm)``, each (n, m); paper eq. (12)."""
+        x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
+        x_img, y_img = self.image(errors, points)
+        return x_img - x_ideal, y_img - y_ideal
+
+    def jacobian(self, points):
+        """First-order sensitivities of image error at zero error.
+
+        Returns
+        -------
+        J : ndarray, shape (2, m, S)
+            ``J[0]`` d err_x / d source in object mm per mm or per rad; ``J[1]``
+            d err_y / d source in image-plane mm per mm or per rad.
+        """
+        P = _as_points(points)
+        q0, y_c, z_c = (a[0] for a in self.camera_points(np.zeros((1, len(self.sources))), P))
+        frames, object2base, camera2base = self.chain.nominal_frames(q0)
+        p_base = np.einsum("mij,mj->mi", object2base[:, :3, :3], P) + object2base[:, :3, 3]
+        base2camera = invert(camera2base)
+        n_obj = len(self.chain.object)
+        dp = np.empty((len(self.sources), len(P), 3))
+        for k, frame2base in enumerate(frames):
+            base2frame = invert(frame2base)
+            r = np.einsum("mij,mj->mi", base2frame[:, :3, :3], p_base) + base2frame[:, :3, 3]
+            frame2camera = (base2camera @ frame2base)[:, :3, :3]
+            sign = 1.0 if k < n_obj else -1.0  # camera-side errors enter inverted
+            for c in range(6):
+                dp[6 * k + c] = sign * np.einsum("mij,mj->mi", frame2camera, generator_action(c, r))
+        d = self._d_nominal
+        dq = -dp[..., 0] / d[0]
+        dy = dp[..., 1] + dq * d[1]
+        dz = dp[..., 2] + dq * d[2]
+        gy, gz = self.camera.project_gradient(y_c, z_c)
+        jx = -dq * d[0]
+        jy = gy * dy + gz * dz
+        return np.stack([jx.T, jy.T])

@@ -1,0 +1,255 @@
+"""Study files: load and validate a TOML description of one machine.
+
+A study holds the kinematic chain, the camera, the field of object points, the
+drawing units, the tolerance bands and the pixel-error budget. Every problem
+in the file is reported as a :class:`~tolalloc.errors.TolallocError` naming the
+file, the key and what was expected; nothing is half-loaded.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import tomllib
+from dataclasses import dataclass, field
+from functools import cached_property
+from pathlib import Path
+
+import numpy as np
+
+from . import units as u
+from ._reader import Reader
+from .camera import LineScanCamera
+from .chain import Chain, Joint
+from .errors import TolallocError
+from .model import ErrorModel
+from .tolerances import Tolerance, parse_tolerances
+
+_TOP = ("study", "units", "camera", "field", "chain", "defaults", "tolerances", "budget")
+_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+
+
+@dataclass(frozen=True)
+class Budget:
+    """Pixel-error budget per image direction and the yield it must be met with."""
+
+    x_px: float
+    y_px: float
+    yield_target: float = 0.9973
+
+
+@dataclass(frozen=True, eq=False)
+class Study:
+    """A validated study. Build one with :func:`load_study`."""
+
+    path: Path
+    sha256: str
+    name: str
+    title: str
+    revision: str
+    parent: str | None
+    chain: Chain
+    camera: LineScanCamera
+    field_mm: np.ndarray = field(repr=False)
+    units: dict = field(repr=False)
+    tolerances: dict[str, Tolerance] = field(repr=False)
+    budget: Budget = field(repr=False)
+    document: dict = field(repr=False)
+
+    @property
+    def sources(self) -> list[str]:
+        return self.chain.sources
+
+    @property
+    def kinds(self) -> list[str]:
+        """``"linear"`` or ``"angular"`` for each source."""
+        return ["linear" if s.startswith("delta") else "angular" for s in self.sources]
+
+    @cached_property
+    def scale(self) -> np.ndarray:
+        """Model units (mm or rad) per drawing unit, shape (S,)."""
+        return np.array([u.factor(self.units[k], k) for k in self.kinds])
+
+    @cached_property
+    def model(self) -> ErrorModel:
+        return ErrorModel(self.chain, self.camera)
+
+    def drawing_units(self, name: str) -> str:
+        return self.units["linear" if name.startswith("delta") else "angular"]
+
+
+def load_study(path) -> Study:
+    """Load and validate a study file.
+
+    Raises
+    ------
+    TolallocError
+        Naming the file, the key and what was expected.
+    """
+    path = Path(path)
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise TolallocError(f"cannot read study file ({exc.strerror})", str(path)) from None
+    try:
+        doc = tomllib.loads(raw.decode("utf-8"))
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        raise TolallocError(f"not valid TOML: {exc}", str(path)) from None
+    r = Reader(path)
+    r.keys(doc, _TOP, "top level")
+    meta = _parse_meta(r, doc)
+    chain = _parse_chain(r, doc)
+    study = Study(
+        path=path,
+        sha256=hashlib.sha256(raw).hexdigest(),
+        chain=chain,
+        camera=_parse_camera(r, doc),
+        field_mm=_parse_field(r, doc),
+        units=_parse_units(r, doc),
+        tolerances=parse_tolerances(r, doc, chain.sources),
+        budget=_parse_budget(r, doc),
+        document=doc,
+        **meta,
+    )
+    _check_geometry(r, study)
+    return study
+
+
+def _parse_meta(r: Reader, doc):
+    t = r.table(doc, "study", "[study]")
+    r.keys(t, ("name", "title", "revision", "parent"), "[study]")
+    name = r.string(t, "name", "[study]")
+    if not _NAME.match(name):
+        r.fail("[study] name", f"expected letters, digits, '_', '.' or '-' only, got {name!r}")
+    return {
+        "name": name,
+        "title": r.string(t, "title", "[study]", name),
+        "revision": r.string(t, "revision", "[study]", "A"),
+        "parent": r.string(t, "parent", "[study]", None) if "parent" in t else None,
+    }
+
+
+def _parse_units(r: Reader, doc):
+    t = r.table(doc, "units", "[units]", {})
+    r.keys(t, ("linear", "angular"), "[units]")
+    return {
+        "linear": r.string(t, "linear", "[units]", u.DEFAULT_UNITS["linear"], u.LINEAR_UNITS),
+        "angular": r.string(t, "angular", "[units]", u.DEFAULT_UNITS["angular"], u.ANGULAR_UNITS),
+    }
+
+
+def _parse_camera(r: Reader, doc):
+    t = r.table(doc, "camera", "[camera]")
+    keys = ("focal_length_mm", "k1", "pixel_pitch_mm", "scan_pitch_mm")
+    r.keys(t, keys, "[camera]")
+    return LineScanCamera(
+        focal_length_mm=r.number(t, "focal_length_mm", "[camera]", check="positive"),
+        k1=r.number(t, "k1", "[camera]", 0.0),
+        pixel_pitch_mm=r.number(t, "pixel_pitch_mm", "[camera]", check="positive"),
+        scan_pitch_mm=r.number(t, "scan_pitch_mm", "[camera]", check="positive"),
+    )
+
+
+def _parse_field(r: Reader, doc):
+    t = r.table(doc, "field", "[field]")
+    if "points" in t:
+        r.keys(t, ("points",), "[field]")
+        pts = t["points"]
+        if not isinstance(pts, list) or not pts:
+            r.fail("[field] points", "expected a non-empty list of [x_mm, y_mm] pairs")
+        return np.array(
+            [r.numbers({"p": p}, "p", f"[field] points[{i}]", 2) for i, p in enumerate(pts)]
+        )
+    r.keys(t, ("x_mm", "y_mm", "nx", "ny"), "[field]")
+    x_lo, x_hi = r.numbers(t, "x_mm", "[field]", 2)
+    y_lo, y_hi = r.numbers(t, "y_mm", "[field]", 2)
+    nx = r.integer(t, "nx", "[field]", 11, minimum=1)
+    ny = r.integer(t, "ny", "[field]", 11, minimum=1)
+    for key, lo, hi, n in (("x_mm", x_lo, x_hi, nx), ("y_mm", y_lo, y_hi, ny)):
+        if lo > hi or (lo == hi and n > 1):
+            r.fail(f"[field] {key}", f"expected [low, high] with low < high, got [{lo}, {hi}]")
+    X, Y = np.meshgrid(np.linspace(x_lo, x_hi, nx), np.linspace(y_lo, y_hi, ny), indexing="ij")
+    return np.column_stack([X.ravel(), Y.ravel()])
+
+
+def _parse_budget(r: Reader, doc):
+    t = r.table(doc, "budget", "[budget]")
+    r.keys(t, ("x_px", "y_px", "yield"), "[budget]")
+    y = r.number(t, "yield", "[budget]", 0.9973)
+    if not 0.0 < y < 1.0:
+        r.fail("[budget] yield", f"expected a fraction between 0 and 1, got {y}")
+    return Budget(
+        r.number(t, "x_px", "[budget]", check="positive"),
+        r.number(t, "y_px", "[budget]", check="positive"),
+        y,
+    )
+
+
+def _parse_joint(r: Reader, t, where):
+    if not isinstance(t, dict):
+        r.fail(where, f"expected a table, got {t!r}")
+    r.keys(t, ("name", "type", "offset_mm", "travel_mm"), where)
+    name = r.string(t, "name", where)
+    if not re.fullmatch(r"[A-Za-z0-9]+", name):
+        r.fail(f"{where} name", f"expected letters and digits only, got {name!r}")
+    kind = r.string(t, "type", where, "fixed", ("fixed", "prismatic"))
+    offset = r.numbers(t, "offset_mm", where, 3, [0.0, 0.0, 0.0])
+    if kind == "fixed":
+        if "travel_mm" in t:
+            r.fail(f"{where} travel_mm", "only a prismatic joint has a travel")
+        return Joint(name, offset)
+    lo, hi = r.numbers(t, "travel_mm", where, 2)
+    if not lo < hi:
+        r.fail(f"{where} travel_mm", f"expected [low, high] with low < high, got [{lo}, {hi}]")
+    return Joint(name, offset, prismatic=True, travel_mm=(lo, hi))
+
+
+def _parse_chain(r: Reader, doc):
+    t = r.table(doc, "chain", "[chain]")
+    r.keys(t, ("object", "camera"), "[chain]")
+    branches = {}
+    for branch in ("object", "camera"):
+        joints = t.get(branch)
+        if not isinstance(joints, list) or not joints:
+            r.fail(f"[[chain.{branch}]]", "missing: expected one or more joints")
+        branches[branch] = tuple(
+            _parse_joint(r, j, f"[[chain.{branch}]] #{i + 1}") for i, j in enumerate(joints)
+        )
+    chain = Chain(**branches)
+    names = [j.name for j in chain.joints]
+    for i, name in enumerate(names):
+        if name in names[:i]:
+            r.fail("[chain]", f"duplicate joint name {name!r}")
+    rails = [j.name for j in chain.joints if j.prismatic]
+    if len(rails) != 1:
+        r.fail("[chain]", f"expected exactly one prismatic joint (the guide rail), got {len(rails)}")
+    _check_source_names(r, chain)
+    return chain
+
+
+def _check_source_names(r: Reader, chain):
+    # Names like joint "2" + "3x" vs "23" + "x" must not collide.
+    sources = chain.sources
+    if len(set(sources)) != len(sources):
+        r.fail("[chain]", "joint names give clashing source names; rename a joint")
+
+
+def _check_geometry(r: Reader, study: Study):
+    """The object must sit beyond the pinhole and be scanned within the rail travel."""
+    model = study.model
+    q, _, z_c = model.camera_points(np.zeros((1, len(study.sources))), study.field_mm)
+    f = study.camera.focal_length_mm
+    if np.any(z_c + f >= 0):
+        r.fail(
+            "[chain]",
+            f"the object must lie more than the focal length ({f} mm) below the camera; "
+            f"its nominal distance is {-z_c.max():g} mm",
+        )
+    rail = study.chain.rail_joint
+    lo, hi = rail.travel_mm
+    if q.min() < lo or q.max() > hi:
+        r.fail(
+            f"[chain] {rail.name} travel_mm",
+            f"the field is scanned at rail positions {q.min():g} to {q.max():g} mm, "
+            f"outside the travel [{lo:g}, {hi:g}]",
+        )
