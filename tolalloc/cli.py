@@ -10,6 +10,7 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from .errors import TolallocError
@@ -36,7 +37,7 @@ def user_errors(fn):
         try:
             return fn(*args, **kwargs)
         except TolallocError as exc:
-            err.print(f"[bold red]error:[/] {exc}", highlight=False, markup=True, soft_wrap=True)
+            err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
             raise typer.Exit(2) from None
 
     return wrapper
@@ -66,8 +67,13 @@ def sensitivity(study: StudyArg, as_json: JsonOpt = False):
             t.add_column(col, justify="right" if "S" in col or "%" in col else "left")
         for r in part.itertuples():
             t.add_row(
-                r.name, r.kind, f"{r.max_abs:.5g}", r.max_abs_unit,
-                f"{r.max_abs_px:.4g}", r.px_unit, f"{r.share_pct:.1f}",
+                r.name,
+                r.kind,
+                f"{r.max_abs:.5g}",
+                r.max_abs_unit,
+                f"{r.max_abs_px:.4g}",
+                r.px_unit,
+                f"{r.share_pct:.1f}",
             )
         out.print(t)
 
@@ -76,14 +82,18 @@ def sensitivity(study: StudyArg, as_json: JsonOpt = False):
 @user_errors
 def evaluate(
     study: StudyArg,
-    errors: Annotated[Path, typer.Option("--errors", help="CSV: a row per machine, columns by source.")],
+    errors: Annotated[
+        Path, typer.Option("--errors", help="CSV: a row per machine, columns by source.")
+    ],
     points: Annotated[
-        Path | None, typer.Option("--points", help="CSV with x_mm, y_mm (default: the study's field).")
+        Path | None,
+        typer.Option("--points", help="CSV with x_mm, y_mm (default: the study's field)."),
     ] = None,
     as_json: JsonOpt = False,
 ):
     """Exact image error of given machines (error vectors in drawing units)."""
-    from .evaluate import evaluate as run, read_errors, read_points
+    from .evaluate import evaluate as run
+    from .evaluate import read_errors, read_points
 
     s = load_study(study)
     df = run(s, read_errors(s, errors), read_points(points) if points is not None else None)

@@ -222,7 +222,9 @@ def _parse_chain(r: Reader, doc):
             r.fail("[chain]", f"duplicate joint name {name!r}")
     rails = [j.name for j in chain.joints if j.prismatic]
     if len(rails) != 1:
-        r.fail("[chain]", f"expected exactly one prismatic joint (the guide rail), got {len(rails)}")
+        r.fail(
+            "[chain]", f"expected exactly one prismatic joint (the guide rail), got {len(rails)}"
+        )
     _check_source_names(r, chain)
     return chain
 

@@ -63,7 +63,9 @@ class Tolerance:
 def _band(r: Reader, value, loc):
     if isinstance(value, list):
         if len(value) != 2:
-            r.fail(loc, f"expected a number t (for +-t) or [lower, upper], got a list of {len(value)}")
+            r.fail(
+                loc, f"expected a number t (for +-t) or [lower, upper], got a list of {len(value)}"
+            )
         lo, hi = (r.as_number(v, f"{loc}[{i}]") for i, v in enumerate(value))
         if not lo < hi:
             r.fail(loc, f"expected lower < upper, got [{lo}, {hi}]")
@@ -96,7 +98,9 @@ def parse_tolerance(r: Reader, name: str, entry, defaults: dict) -> Tolerance:
         shift = r.number(entry, "shift_fraction", loc) * 0.5 * (hi - lo)
     tol = Tolerance(name, lo, hi, dist, coverage, shift)
     if not lo < tol.mean < hi:
-        r.fail(f"{loc}.shift", f"mean shift puts the mean at {tol.mean:g}, outside [{lo:g}, {hi:g}]")
+        r.fail(
+            f"{loc}.shift", f"mean shift puts the mean at {tol.mean:g}, outside [{lo:g}, {hi:g}]"
+        )
     return tol
 
 
@@ -108,14 +112,19 @@ def parse_tolerances(r: Reader, doc: dict, sources) -> dict[str, Tolerance]:
         "distribution": r.string(
             defaults_table, "distribution", "[defaults]", DEFAULTS["distribution"], DISTRIBUTIONS
         ),
-        "coverage": r.number(defaults_table, "coverage", "[defaults]", DEFAULTS["coverage"], "positive"),
+        "coverage": r.number(
+            defaults_table, "coverage", "[defaults]", DEFAULTS["coverage"], "positive"
+        ),
     }
     table = r.table(doc, "tolerances", "[tolerances]")
     known = set(sources)
     out = {}
     for name, entry in table.items():
         if name not in known:
-            r.fail(f"[tolerances] {name}", f"unknown source; the chain's sources are {_sample(sources)}")
+            r.fail(
+                f"[tolerances] {name}",
+                f"unknown source; the chain's sources are {_sample(sources)}",
+            )
         out[name] = parse_tolerance(r, name, entry, defaults)
     return out
 

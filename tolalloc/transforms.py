@@ -5,7 +5,8 @@ in frame ``a`` to coordinates in frame ``b``. An error transform of one joint is
 
     E = Trans(delta_x, delta_y, delta_z) @ Rz(eps_z) @ Ry(eps_y) @ Rx(eps_x)
 
-(extrinsic rotations about x, then y, then z: scipy's ``from_euler("xyz")``).
+(extrinsic rotations about x, then y, then z: scipy's ``from_euler("xyz")``,
+which the tests use as the oracle for :func:`rotation_xyz`).
 To first order the rotation order does not matter; it only fixes the exact
 second-order terms.
 """
@@ -13,7 +14,6 @@ second-order terms.
 from __future__ import annotations
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 #: Component order of a joint's six error sources.
 COMPONENTS = ("delta", "delta", "delta", "eps", "eps", "eps")
@@ -39,6 +39,32 @@ def translation(offset):
     return T
 
 
+def rotation_xyz(angles):
+    """``Rz(c) @ Ry(b) @ Rx(a)`` for angles ``(..., 3)`` = ``(a, b, c)`` in rad.
+
+    Built from sines and cosines directly: scipy's quaternion route costs about
+    15x more and this is the exact model's hot path.
+
+    Returns
+    -------
+    R : ndarray, shape (..., 3, 3)
+    """
+    angles = np.asarray(angles, dtype=float)
+    ca, cb, cc = np.moveaxis(np.cos(angles), -1, 0)
+    sa, sb, sc = np.moveaxis(np.sin(angles), -1, 0)
+    R = np.empty(angles.shape[:-1] + (3, 3))
+    R[..., 0, 0] = cb * cc
+    R[..., 0, 1] = sa * sb * cc - ca * sc
+    R[..., 0, 2] = ca * sb * cc + sa * sc
+    R[..., 1, 0] = cb * sc
+    R[..., 1, 1] = sa * sb * sc + ca * cc
+    R[..., 1, 2] = ca * sb * sc - sa * cc
+    R[..., 2, 0] = -sb
+    R[..., 2, 1] = sa * cb
+    R[..., 2, 2] = ca * cb
+    return R
+
+
 def error_transform(errors):
     """Error transforms of one joint for a batch of error vectors.
 
@@ -53,7 +79,7 @@ def error_transform(errors):
     """
     errors = np.atleast_2d(np.asarray(errors, dtype=float))
     E = np.zeros((errors.shape[0], 4, 4))
-    E[:, :3, :3] = Rotation.from_euler("xyz", errors[:, 3:]).as_matrix()
+    E[:, :3, :3] = rotation_xyz(errors[:, 3:])
     E[:, :3, 3] = errors[:, :3]
     E[:, 3, 3] = 1.0
     return E

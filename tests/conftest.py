@@ -1,0 +1,45 @@
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+from typer.testing import CliRunner
+
+ROOT = Path(__file__).resolve().parents[1]
+PAPER = ROOT / "studies" / "line_scan_paper.toml"
+sys.path.insert(0, str(Path(__file__).parent))
+
+
+@pytest.fixture(scope="session")
+def paper():
+    import tolalloc
+
+    return tolalloc.load_study(PAPER)
+
+
+@pytest.fixture
+def paper_text():
+    return PAPER.read_text()
+
+
+@pytest.fixture
+def write_study(tmp_path):
+    def write(text, name="study.toml"):
+        path = tmp_path / name
+        path.write_text(text)
+        return path
+
+    return write
+
+
+@pytest.fixture
+def cli():
+    from tolalloc.cli import app
+
+    runner = CliRunner()
+
+    def run(*args):
+        return runner.invoke(app, [str(a) for a in args])
+
+    return run

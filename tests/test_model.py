@@ -1,0 +1,134 @@
+"""The exact model against independent computations; the Jacobian against the
+exact model; exact versus first order as errors shrink."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import reference
+
+from tolalloc.camera import LineScanCamera
+from tolalloc.chain import Chain, Joint
+from tolalloc.model import ErrorModel
+
+CAMERA = LineScanCamera(72.0, 8.64e-3, 0.007, 0.0304)
+
+# The camera rides the rail over a fixed object; offsets in x and y as well as z.
+CAMERA_RIDES = {
+    "object": [("1a", (0.0, 0.0, 100.0), False), ("ab", (20.0, -10.0, 5.0), False)],
+    "camera": [
+        ("1c", (0.0, 0.0, 400.0), False),
+        ("cs", (0.0, 5.0, 0.0), True),
+        ("c6", (3.0, 0.0, -50.0), False),
+    ],
+}
+# More bodies on the object side, object rides the rail, offsets off-axis.
+LONG_OBJECT = {
+    "object": [
+        ("12", (1.0, 2.0, 140.0), False),
+        ("23", (0.0, -3.0, 30.0), False),
+        ("23s", (0.0, 0.0, 0.0), True),
+        ("34", (5.0, 0.0, 12.0), False),
+        ("45", (0.0, 4.0, 8.0), False),
+    ],
+    "camera": [("16", (-2.0, 1.0, 600.0), False), ("67", (0.0, 0.0, -60.0), False)],
+}
+
+
+def as_chain(spec):
+    def joints(branch):
+        return tuple(
+            Joint(n, o, prismatic=p, travel_mm=(-500.0, 500.0) if p else None) for n, o, p in branch
+        )
+
+    return Chain(object=joints(spec["object"]), camera=joints(spec["camera"]))
+
+
+def random_errors(rng, n, S, linear=0.05, angular=1e-3):
+    scale = np.tile([linear] * 3 + [angular] * 3, S // 6)
+    return rng.uniform(-1, 1, size=(n, S)) * scale
+
+
+POINTS = np.array([[0.0, 0.0], [80.0, -60.0], [-100.0, 100.0], [37.0, 12.5]])
+
+
+@pytest.mark.parametrize("spec", [CAMERA_RIDES, LONG_OBJECT], ids=["camera_rides", "long_object"])
+def test_exact_model_matches_reference(spec):
+    model = ErrorModel(as_chain(spec), CAMERA)
+    E = random_errors(np.random.default_rng(1), 5, len(model.sources))
+    ex, ey = model.image_error(E, POINTS)
+    for i in range(len(E)):
+        for j, p in enumerate(POINTS):
+            rx, ry = reference.image_error(spec, (72.0, 8.64e-3), E[i], p)
+            assert ex[i, j] == pytest.approx(rx, abs=1e-10)
+            assert ey[i, j] == pytest.approx(ry, abs=1e-10)
+
+
+@pytest.mark.parametrize("spec", [CAMERA_RIDES, LONG_OBJECT], ids=["camera_rides", "long_object"])
+def test_jacobian_matches_reference_differences(spec):
+    model = ErrorModel(as_chain(spec), CAMERA)
+    J = model.jacobian(POINTS)
+    S, h = len(model.sources), 1e-6
+    for s in range(S):
+        e = np.zeros(S)
+        e[s] = h
+        for j, p in enumerate(POINTS):
+            plus = reference.image_error(spec, (72.0, 8.64e-3), e, p)
+            minus = reference.image_error(spec, (72.0, 8.64e-3), -e, p)
+            fd = (np.array(plus) - np.array(minus)) / (2 * h)
+            np.testing.assert_allclose(J[:, j, s], fd, atol=2e-7, err_msg=model.sources[s])
+
+
+def test_jacobian_matches_central_differences_of_exact_model(paper):
+    model, P = paper.model, paper.field_mm
+    J = model.jacobian(P)
+    S, h = len(model.sources), 1e-6
+    E = np.zeros((2 * S, S))
+    E[np.arange(S), np.arange(S)] = h
+    E[S + np.arange(S), np.arange(S)] = -h
+    ex, ey = model.image_error(E, P)
+    fd = np.stack([(ex[:S] - ex[S:]).T, (ey[:S] - ey[S:]).T]) / (2 * h)
+    # Central differences are exact for the affine parts; the rest has O(h^2)
+    # truncation and O(eps/h) rounding, both far below 1e-7 here.
+    np.testing.assert_allclose(J, fd, atol=1e-7 * np.abs(J).max())
+
+
+@pytest.mark.parametrize("spec", [None, CAMERA_RIDES], ids=["paper", "camera_rides"])
+def test_exact_minus_first_order_shrinks_quadratically(paper, spec):
+    model = paper.model if spec is None else ErrorModel(as_chain(spec), CAMERA)
+    P = paper.field_mm
+    J = model.jacobian(P)
+    direction = random_errors(np.random.default_rng(3), 1, len(model.sources), 0.02, 2e-4)[0]
+    hs = np.array([1.0, 0.3, 0.1, 0.03])
+    residual = []
+    for h in hs:
+        ex, ey = model.image_error(h * direction[None], P)
+        lin = J @ (h * direction)
+        residual.append(max(np.abs(ex[0] - lin[0]).max(), np.abs(ey[0] - lin[1]).max()))
+    slope = np.polyfit(np.log(hs), np.log(residual), 1)[0]
+    assert slope == pytest.approx(2.0, abs=0.05)
+    assert residual[0] > 0
+
+
+def test_zero_error_gives_zero_image_error(paper):
+    ex, ey = paper.model.image_error(np.zeros((3, 36)), paper.field_mm)
+    assert ex.shape == ey.shape == (3, 121)
+    assert np.abs(ex).max() < 1e-12 and np.abs(ey).max() < 1e-15
+
+
+def test_batch_equals_one_at_a_time(paper):
+    E = random_errors(np.random.default_rng(5), 7, 36)
+    ex, ey = paper.model.image_error(E, paper.field_mm)
+    for i in range(len(E)):
+        one = paper.model.image_error(E[i : i + 1], paper.field_mm)
+        np.testing.assert_array_equal(one[0][0], ex[i])
+        np.testing.assert_array_equal(one[1][0], ey[i])
+
+
+def test_single_linear_source_is_exact(paper):
+    """A pure x shift of the rail moves the image by exactly that much in x."""
+    e = np.zeros((1, 36))
+    e[0, paper.sources.index("delta23sx")] = 0.123
+    ex, ey = paper.model.image_error(e, paper.field_mm)
+    np.testing.assert_allclose(ex, 0.123, rtol=1e-12)
+    np.testing.assert_allclose(ey, 0.0, atol=1e-15)
