@@ -7,12 +7,14 @@ figures::
     study = tolalloc.load_study("studies/line_scan_paper.toml")
     tolalloc.sensitivity_table(study)          # the paper's Fig. 5, as a DataFrame
     study.model.image_error(errors, points)    # exact model, mm and rad in
+    tolalloc.simulate(study, 100_000).plot()   # Monte Carlo yield and distortion field
 """
 
 from importlib.metadata import PackageNotFoundError, version
 
 from .errors import TolallocError
 from .evaluate import evaluate
+from .montecarlo import simulate
 from .sensitivity import jacobian_px, sensitivity_table
 from .study import Study, load_study
 
@@ -28,5 +30,6 @@ __all__ = [
     "jacobian_px",
     "load_study",
     "sensitivity_table",
+    "simulate",
     "__version__",
 ]

@@ -68,24 +68,48 @@ class Chain:
         return [errors[:, 6 * k : 6 * k + 6] for k in range(len(self.joints))]
 
     def _branch_products(self, branch, errs):
-        """``(pre, post)`` of a branch around its rail translation, each (n, 4, 4).
+        """``(pre, rail_error, rest)`` of a branch, each (n, 4, 4).
 
-        Without a rail in the branch, ``pre`` is the whole product and ``post`` is I.
+        The branch is ``pre @ Trans(q x) @ rail_error @ rest``; without the rail
+        in the branch, ``pre`` is the whole product and the others are I.
         """
         n = errs[0].shape[0]
-        pre = np.broadcast_to(np.eye(4), (n, 4, 4)).copy()
-        post = None
+        eye = np.broadcast_to(np.eye(4), (n, 4, 4))
+        pre, rail_error, rest = eye.copy(), eye, None
         for joint, e in zip(getattr(self, branch), errs, strict=True):
             if joint.prismatic:
                 pre = pre @ translation(joint.offset_mm)
-                post = error_transform(e)
-            elif post is None:
+                rail_error, rest = error_transform(e), eye
+            elif rest is None:
                 pre = pre @ translation(joint.offset_mm) @ error_transform(e)
             else:
-                post = post @ translation(joint.offset_mm) @ error_transform(e)
-        if post is None:
-            post = np.broadcast_to(np.eye(4), (n, 4, 4))
-        return pre, post
+                rest = rest @ translation(joint.offset_mm) @ error_transform(e)
+        return pre, rail_error, eye if rest is None else rest
+
+    def rail_split(self, errors):
+        """The object-to-camera map around the rail, for errors that vary along it.
+
+        Parameters
+        ----------
+        errors : array_like, shape (n, 6 * n_joints)
+            Error vectors in mm and rad; the rail's own six entries are used as
+            its error transform, so pass zeros there to apply a profile instead.
+
+        Returns
+        -------
+        A, B : ndarray, shape (n, 4, 4)
+            For a rail in the object branch, ``p_camera = A @ (q x + E_rail @ B @ p)``;
+            in the camera branch, ``p_camera = A @ E_rail^-1 @ (B @ p - q x)``.
+        branch : str
+            ``"object"`` or ``"camera"``.
+        """
+        errs = self._errors_by_joint(errors)
+        n_obj = len(self.object)
+        o_pre, o_rail, o_rest = self._branch_products("object", errs[:n_obj])
+        c_pre, c_rail, c_rest = self._branch_products("camera", errs[n_obj:])
+        if self.rail[0] == "object":
+            return invert(c_pre) @ o_pre, o_rail @ o_rest, "object"
+        return invert(c_rail @ c_rest), invert(c_pre) @ o_pre, "camera"
 
     def object2camera_affine(self, errors):
         """The object-to-camera map as an affine function of the rail position.
@@ -93,7 +117,8 @@ class Chain:
         Parameters
         ----------
         errors : array_like, shape (n, 6 * n_joints)
-            Error vectors in mm and rad, in :attr:`sources` order.
+            Error vectors in mm and rad, in :attr:`sources` order, constant
+            along the rail.
 
         Returns
         -------
@@ -103,15 +128,9 @@ class Chain:
             Camera-frame motion of an object point per mm of rail travel, so that
             ``p_camera(q) = M @ p + q * d``.
         """
-        errs = self._errors_by_joint(errors)
-        n_obj = len(self.object)
-        o_pre, o_post = self._branch_products("object", errs[:n_obj])
-        c_pre, c_post = self._branch_products("camera", errs[n_obj:])
-        if self.rail[0] == "object":
-            left = invert(c_pre) @ o_pre
-            return left @ o_post, left[:, :3, :3] @ RAIL_AXIS
-        left = invert(c_post)
-        return left @ invert(c_pre) @ o_pre, -left[:, :3, :3] @ RAIL_AXIS
+        A, B, branch = self.rail_split(errors)
+        sign = 1.0 if branch == "object" else -1.0
+        return A @ B, sign * A[:, :3, :3] @ RAIL_AXIS
 
     def nominal_frames(self, q):
         """Nominal ``frame2base`` of every joint's error frame at rail positions ``q``.

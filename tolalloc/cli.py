@@ -103,5 +103,62 @@ def evaluate(
         df.to_csv(sys.stdout, index=False, float_format="%.9g")
 
 
+def parse_samples(text: str):
+    """``"auto"`` or a positive integer (``1e6`` and ``1_000_000`` accepted)."""
+    if text == "auto":
+        return "auto"
+    try:
+        value = float(text.replace("_", ""))
+    except ValueError:
+        value = float("nan")
+    if not value.is_integer() or value <= 0:
+        raise TolallocError(
+            f"expected a positive whole number or 'auto', got {text!r}", key="--samples"
+        )
+    return int(value)
+
+
+SamplesOpt = Annotated[
+    str, typer.Option("--samples", help="Machines to draw, or 'auto' to run until converged.")
+]
+SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, same numbers.")]
+
+
+@app.command()
+@user_errors
+def simulate(
+    study: StudyArg, samples: SamplesOpt = "10000", seed: SeedOpt = 0, as_json: JsonOpt = False
+):
+    """Monte Carlo: draw machines within their bands, report yield against the budget."""
+    from .montecarlo import simulate as run
+
+    n = parse_samples(samples)
+    s = load_study(study)
+    result = run(s, n, seed, show_progress=True)
+    if as_json:
+        emit_json(result.to_dict())
+        return
+    lo, hi = result.yield_ci
+    out.print(
+        f"[bold]{s.name}[/]: {result.samples} machines{' (auto)' if result.auto else ''}, "
+        f"seed {seed}\n"
+        f"yield {100 * result.yield_:.3f} % (95 % CI {100 * lo:.3f} to {100 * hi:.3f} %), "
+        f"{result.ppm_out:.0f} ppm out of budget",
+        highlight=False,
+    )
+    t = Table(title="worst |error| over the field")
+    for col in ("", escape("x [px]"), escape("y [px]")):
+        t.add_column(col, justify="right")
+    rows = [("budget", "budget_px"), ("p50", "p50"), ("p95", "p95"), ("p99", "p99")]
+    rows += [("p99.73", "p99_73"), ("max", "max"), ("WC stack", "wc_px"), ("RSS stack", "rss_px")]
+    rows += [("Bender stack", "bender_px")]
+    dirs = [result.direction(d) for d in "xy"]
+    for label, key in rows:
+        t.add_row(label, *(f"{r[key]:.3f}" for r in dirs))
+    t.add_row("Cpk (field min)", *("-" if r["cpk"] is None else f"{r['cpk']:.2f}" for r in dirs))
+    out.print(t)
+    out.print("WC, RSS, Bender: first-order stacks at their worst field point.", style="dim")
+
+
 def main():
     app()

@@ -16,7 +16,13 @@ import numpy as np
 
 from .camera import LineScanCamera
 from .chain import Chain
-from .transforms import generator_action, invert
+from .transforms import generator_action, invert, rotate_xyz
+
+#: Newton steps of the crossing solve once rail errors vary with rail position.
+#: Each step multiplies the error in q by the profiles' slope along the travel
+#: (1e-5 for straightness, 3e-3 for a 5 um lead error of 10 mm period), so four
+#: leave < 1e-12 mm; the count is fixed so results never depend on the batch.
+NEWTON_STEPS = 4
 
 
 def _as_points(points):
@@ -42,7 +48,7 @@ class ErrorModel:
         # Camera x of the object origin at q = 0: fixes where image x = object x.
         self._x_origin = M[0, 0, 3]
 
-    def camera_points(self, errors, points):
+    def camera_points(self, errors, points, rail=None):
         """Camera-frame coordinates of object points at their view-plane crossing.
 
         Parameters
@@ -51,6 +57,12 @@ class ErrorModel:
             Error vectors in mm and rad, in :attr:`sources` order.
         points : array_like, shape (m, 2)
             Object points ``(x, y)`` in mm, on the object's z = 0 plane.
+        rail : callable, optional
+            Rail running errors that vary along the travel: ``rail(q, constant)``
+            maps rail positions (n, m) and constants (n, 6) to the rail's six
+            errors in mm and rad, a list of arrays broadcastable to (n, m), as
+            :class:`~tolalloc.profiles.RailProfiles` does; they add to the
+            rail's entries of ``errors``.
 
         Returns
         -------
@@ -59,6 +71,8 @@ class ErrorModel:
         y_c, z_c : ndarray, shape (n, m)
             Camera-frame coordinates there, mm.
         """
+        if rail is not None:
+            return self._camera_points_along_rail(errors, points, rail)
         M, d = self.chain.object2camera_affine(errors)
         P = _as_points(points)
         R = M[:, :3, :3]
@@ -69,16 +83,51 @@ class ErrorModel:
         z_c = np.einsum("mj,nj->nm", P, R[:, 2]) + M[:, None, 2, 3] + q * d[:, None, 2]
         return q, y_c, z_c
 
-    def image(self, errors, points):
+    def _camera_points_along_rail(self, errors, points, rail):
+        cols = self._rail_columns
+        errors = np.array(errors, dtype=float, ndmin=2)
+        constant = errors[:, cols]
+        errors[:, cols] = 0.0  # the rail's transform is applied point by point below
+        A, B, branch = self.chain.rail_split(errors)
+        P = _as_points(points)
+        w = np.einsum("mj,nij->inm", P, B[:, :3, :3]) + B[:, :3, 3].T[:, :, None]
+        a = [[A[:, i, j, None] for j in range(4)] for i in range(3)]
+
+        def rail_frame(q):
+            """Camera-side vector before A, components (n, m) each."""
+            dx, dy, dz, *angles = rail(q, constant)
+            if branch == "object":
+                x, y, z = rotate_xyz(angles, *w)
+                return x + dx + q, y + dy, z + dz
+            return rotate_xyz(angles, w[0] - dx - q, w[1] - dy, w[2] - dz, inverse=True)
+
+        def camera(v, i):
+            return a[i][0] * v[0] + a[i][1] * v[1] + a[i][2] * v[2] + a[i][3]
+
+        slope = (1.0 if branch == "object" else -1.0) * a[0][0]  # d x_c / d q, no profiles
+        q = -camera(w, 0) / slope
+        for _ in range(NEWTON_STEPS):
+            q = q - camera(rail_frame(q), 0) / slope
+        v = rail_frame(q)
+        return q, camera(v, 1), camera(v, 2)
+
+    @property
+    def _rail_columns(self):
+        return [self.sources.index(s) for s in self.chain.rail_joint.sources]
+
+    def image(self, errors, points, rail=None):
         """Image coordinates ``(x_mm, y_mm)``, each (n, m): x object mm, y image mm."""
-        q, y_c, z_c = self.camera_points(errors, points)
+        q, y_c, z_c = self.camera_points(errors, points, rail)
         x_img = -q * self._d_nominal[0] - self._x_origin
         return x_img, self.camera.project(y_c, z_c)
 
-    def image_error(self, errors, points):
-        """Exact image error ``(err_x_mm, err_y_mm)``, each (n, m); paper eq. (12)."""
+    def image_error(self, errors, points, rail=None):
+        """Exact image error ``(err_x_mm, err_y_mm)``, each (n, m); paper eq. (12).
+
+        See :meth:`camera_points` for the arguments.
+        """
         x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
-        x_img, y_img = self.image(errors, points)
+        x_img, y_img = self.image(errors, points, rail)
         return x_img - x_ideal, y_img - y_ideal
 
     def jacobian(self, points):

@@ -106,7 +106,7 @@ def load_study(path) -> Study:
         camera=_parse_camera(r, doc),
         field_mm=_parse_field(r, doc),
         units=_parse_units(r, doc),
-        tolerances=parse_tolerances(r, doc, chain.sources),
+        tolerances=parse_tolerances(r, doc, chain.sources, chain.rail_joint),
         budget=_parse_budget(r, doc),
         document=doc,
         **meta,

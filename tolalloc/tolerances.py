@@ -8,18 +8,39 @@ symmetric band +-t with the default distribution) or an inline table::
     delta23sx = { band = [-5, 8], shift = 1.0 }     # asymmetric, mean shifted
     eps34z   = { value = 3.0 }                      # measured on this machine
 
+The guide rail's six sources may instead be profiles along the travel (the
+Monte Carlo engine evaluates them where each point is scanned)::
+
+    delta23sz = { band = 3, profile = "polynomial", degree = 3 }
+    delta23sx = { band = 2, profile = "periodic", period_mm = 5.0 }
+    eps23sy   = { profile = "table", table = "pitch.csv", band = 1 }
+
+``polynomial``: a random Legendre curve of the given degree over the travel,
+scaled so that it spans a uniformly random fraction of the band (so it never
+leaves it); ``periodic``: ``amplitude * sin(2 pi q / period + phase)`` with a
+uniform random phase and an amplitude uniform within the band's half-width;
+``table``: a CSV of ``position_mm, value`` (drawing units, as measured by a laser
+interferometer) interpolated linearly, optionally plus a random constant drawn
+from ``band``. A table must cover the rail's whole ``travel_mm``.
+
 A source the table does not name is exactly zero.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
 
 from ._reader import Reader
+from .csvio import read_numeric_csv
 
 DISTRIBUTIONS = ("normal", "uniform", "triangular", "truncnormal")
+PROFILES = ("constant", "polynomial", "periodic", "table")
 DEFAULTS = {"distribution": "normal", "coverage": 3.0}
 _KEYS = ("band", "value", "distribution", "coverage", "shift", "shift_fraction")
+_PROFILE_KEYS = {"polynomial": ("degree",), "periodic": ("period_mm",), "table": ("table",)}
 
 
 @dataclass(frozen=True)
@@ -39,6 +60,14 @@ class Tolerance:
         Mean shift from the band's centre, drawing units.
     value : float or None
         A fixed measured value; then the band is ``(value, value)``.
+    profile : str
+        Rail sources only: one of :data:`PROFILES`.
+    degree : int
+        Polynomial profiles: the curve's degree.
+    period_mm : float
+        Periodic profiles: the period along the travel.
+    table : ndarray, shape (k, 2)
+        Table profiles: ``position_mm, value`` rows, increasing positions.
     """
 
     name: str
@@ -48,6 +77,15 @@ class Tolerance:
     coverage: float = DEFAULTS["coverage"]
     shift: float = 0.0
     value: float | None = None
+    profile: str = "constant"
+    degree: int = 0
+    period_mm: float = 0.0
+    table: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def random(self) -> bool:
+        """Whether the source has a random part (a band) at all."""
+        return self.value is None and self.upper > self.lower
 
     @property
     def half_width(self) -> float:
@@ -76,11 +114,14 @@ def _band(r: Reader, value, loc):
     return -t, t
 
 
-def parse_tolerance(r: Reader, name: str, entry, defaults: dict) -> Tolerance:
+def parse_tolerance(r: Reader, name: str, entry, defaults: dict, rail=None) -> Tolerance:
+    """One ``[tolerances]`` entry; ``rail`` is the rail joint if ``name`` is its source."""
     loc = f"[tolerances] {name}"
     if not isinstance(entry, dict):
         entry = {"band": entry}
-    r.keys(entry, _KEYS, loc)
+    if entry.get("profile", "constant") != "constant":
+        return _parse_profile(r, name, entry, defaults, rail)
+    r.keys(entry, _KEYS + ("profile",), loc)
     if "value" in entry:
         if len(entry) > 1:
             r.fail(loc, "a fixed 'value' takes no band, distribution or shift")
@@ -104,8 +145,68 @@ def parse_tolerance(r: Reader, name: str, entry, defaults: dict) -> Tolerance:
     return tol
 
 
-def parse_tolerances(r: Reader, doc: dict, sources) -> dict[str, Tolerance]:
-    """Tolerances by source name, validated against the chain's ``sources``."""
+def _parse_profile(r: Reader, name, entry, defaults, rail) -> Tolerance:
+    loc = f"[tolerances] {name}"
+    kind = r.string(entry, "profile", loc, choices=PROFILES)
+    if rail is None:
+        r.fail(
+            f"{loc}.profile", "only the guide rail's sources (the prismatic joint) take a profile"
+        )
+    extra = ("distribution", "coverage") if kind == "table" else ()
+    r.keys(entry, ("profile", "band") + _PROFILE_KEYS[kind] + extra, loc)
+    if kind == "table":
+        table = _read_table(r, entry, loc, rail)
+        if "band" not in entry:
+            return Tolerance(name, 0.0, 0.0, profile="table", table=table)
+        base = parse_tolerance(
+            r, name, {k: entry[k] for k in ("band",) + extra if k in entry}, defaults
+        )
+        return Tolerance(
+            name,
+            base.lower,
+            base.upper,
+            base.distribution,
+            base.coverage,
+            profile="table",
+            table=table,
+        )
+    if "band" not in entry:
+        r.fail(f"{loc}.band", f"missing required key: a {kind} profile needs a band")
+    lo, hi = _band(r, entry["band"], f"{loc}.band")
+    if kind == "polynomial":
+        degree = r.integer(entry, "degree", loc, 3, minimum=1)
+        if degree > 12:
+            r.fail(f"{loc} degree", f"expected a low order (1 to 12), got {degree}")
+        return Tolerance(name, lo, hi, "uniform", profile=kind, degree=degree)
+    period = r.number(entry, "period_mm", loc, check="positive")
+    return Tolerance(name, lo, hi, "uniform", profile=kind, period_mm=period)
+
+
+def _read_table(r: Reader, entry, loc, rail) -> np.ndarray:
+    rel = r.string(entry, "table", loc)
+    path = Path(r.path).parent / rel
+    df = read_numeric_csv(path, ("position_mm", "value"), required=("position_mm", "value"))
+    table = df[["position_mm", "value"]].to_numpy()
+    where = f"{loc}.table ({path})"
+    if len(table) < 2:
+        r.fail(where, "expected at least two rows of position_mm, value")
+    if np.any(np.diff(table[:, 0]) <= 0):
+        r.fail(where, "expected strictly increasing position_mm")
+    lo, hi = rail.travel_mm
+    if table[0, 0] > lo or table[-1, 0] < hi:
+        r.fail(
+            where,
+            f"covers {table[0, 0]:g} to {table[-1, 0]:g} mm but the rail travels "
+            f"{lo:g} to {hi:g} mm; the table must cover the whole travel",
+        )
+    return table
+
+
+def parse_tolerances(r: Reader, doc: dict, sources, rail=None) -> dict[str, Tolerance]:
+    """Tolerances by source name, validated against the chain's ``sources``.
+
+    ``rail`` is the prismatic joint, whose sources may take profiles.
+    """
     defaults_table = r.table(doc, "defaults", "[defaults]", {})
     r.keys(defaults_table, DEFAULTS, "[defaults]")
     defaults = {
@@ -125,7 +226,8 @@ def parse_tolerances(r: Reader, doc: dict, sources) -> dict[str, Tolerance]:
                 f"[tolerances] {name}",
                 f"unknown source; the chain's sources are {_sample(sources)}",
             )
-        out[name] = parse_tolerance(r, name, entry, defaults)
+        on_rail = rail is not None and name in rail.sources
+        out[name] = parse_tolerance(r, name, entry, defaults, rail if on_rail else None)
     return out
 
 

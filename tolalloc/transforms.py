@@ -65,6 +65,45 @@ def rotation_xyz(angles):
     return R
 
 
+def rotate_xyz(angles, x, y, z, inverse=False):
+    """Apply ``Rz @ Ry @ Rx`` (or its inverse) to vectors given by components.
+
+    Elementwise over broadcastable arrays: for per-point rotations this avoids
+    building (..., 3, 3) matrices.
+
+    Parameters
+    ----------
+    angles : sequence of 3 ndarrays
+        ``(a, b, c)`` about x, y, z in rad, each broadcastable to the components
+        (a per-machine constant costs its trigonometry once per machine).
+    x, y, z : ndarray, shape (...)
+    inverse : bool
+        Apply the transpose ``Rx^T @ Ry^T @ Rz^T`` instead.
+
+    Returns
+    -------
+    x, y, z : ndarray, shape (...)
+    """
+    a, b, c = angles
+    if inverse:
+        a, b, c = -a, -b, -c
+    ca, sa, cb, sb, cc, sc = np.cos(a), np.sin(a), np.cos(b), np.sin(b), np.cos(c), np.sin(c)
+
+    def about_x(x, y, z):
+        return x, ca * y - sa * z, sa * y + ca * z
+
+    def about_y(x, y, z):
+        return cb * x + sb * z, y, cb * z - sb * x
+
+    def about_z(x, y, z):
+        return cc * x - sc * y, sc * x + cc * y, z
+
+    steps = (about_z, about_y, about_x) if inverse else (about_x, about_y, about_z)
+    for step in steps:
+        x, y, z = step(x, y, z)
+    return x, y, z
+
+
 def error_transform(errors):
     """Error transforms of one joint for a batch of error vectors.
 

@@ -1,0 +1,61 @@
+"""Matplotlib figures for notebooks and the report (no pyplot state)."""
+
+from __future__ import annotations
+
+import numpy as np
+from matplotlib.figure import Figure
+
+from .streaming import HIST_PER_DECADE, bin_edges
+
+
+def _coarse_histogram(counts, top, bins=60):
+    """Re-bin the fine log histogram onto ``bins`` linear bins over [0, top]."""
+    edges = np.concatenate([[0.0], bin_edges()])[: len(counts) + 1]
+    centres = 0.5 * (edges[:-1] + edges[1:])
+    out, lin = np.histogram(centres, bins=bins, range=(0.0, top), weights=counts)
+    return out, lin
+
+
+def plot_simulation(result) -> Figure:
+    fig = Figure(figsize=(11, 7.5), layout="constrained")
+    axes = fig.subplots(2, 2)
+    for i, d in enumerate("xy"):
+        ax = axes[0, i]
+        budget = result.budget_px[d]
+        top = max(result.quantiles[d]["max"], budget) * 1.05
+        counts, lin = _coarse_histogram(result.hist[i], top)
+        ax.stairs(counts / result.samples, lin, fill=True, alpha=0.6)
+        ax.axvline(budget, color="crimson", lw=2, label=f"budget {budget:g} px")
+        ax.axvline(result.quantiles[d]["p99_73"], color="k", ls="--", label="99.73 %")
+        ax.set_xlabel(f"worst |{d} error| over the field [px]")
+        ax.set_ylabel("fraction of machines")
+        ax.legend(frameon=False)
+        _field_map(fig, axes[1, i], result, i, d)
+    fig.suptitle(
+        f"{result.study.name}: {result.samples} machines, yield {100 * result.yield_:.2f} %"
+    )
+    return fig
+
+
+def _field_map(fig, ax, result, i, d):
+    P = result.study.field_mm
+    sc = ax.scatter(P[:, 0], P[:, 1], c=result.std_px[:, i], cmap="viridis", s=60, marker="s")
+    mean = result.mean_px[:, i]
+    if np.ptp(mean) > 0 or abs(mean).max() > 0:
+        ax.quiver(
+            P[:, 0],
+            P[:, 1],
+            mean if d == "x" else 0 * mean,
+            mean if d == "y" else 0 * mean,
+            color="w",
+            angles="xy",
+            alpha=0.8,
+        )
+    fig.colorbar(sc, ax=ax, label=f"std of {d} error [px]")
+    ax.set_xlabel("object x [mm]")
+    ax.set_ylabel("object y [mm]")
+    ax.set_aspect("equal")
+    ax.set_title(f"distortion field, {d}: spread (colour), mean (arrows)")
+
+
+__all__ = ["plot_simulation", "HIST_PER_DECADE"]

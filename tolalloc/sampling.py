@@ -1,0 +1,140 @@
+"""From unit samples to machines: each source's distribution (inverse CDF) and
+each rail profile's random coefficients.
+
+The Monte Carlo engine feeds uniform random numbers and the Sobol analysis
+feeds SALib's quasi-random points through the same :class:`InputSpace`, so both
+see exactly the study's bands.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import stats
+
+from .profiles import RailProfiles, scaled_legendre
+from .tolerances import Tolerance
+
+
+def frozen_distribution(tol: Tolerance):
+    """The scipy.stats distribution of a source's value, in drawing units."""
+    lo, hi, mean = tol.lower, tol.upper, tol.mean
+    if tol.distribution == "uniform":
+        return stats.uniform(loc=lo + tol.shift, scale=hi - lo)
+    if tol.distribution == "triangular":
+        return stats.triang(c=0.5, loc=lo + tol.shift, scale=hi - lo)
+    sigma = tol.half_width / tol.coverage
+    if tol.distribution == "normal":
+        return stats.norm(loc=mean, scale=sigma)
+    return stats.truncnorm(a=(lo - mean) / sigma, b=(hi - mean) / sigma, loc=mean, scale=sigma)
+
+
+def standard_deviation(tol: Tolerance) -> float:
+    """Standard deviation of a source's value (drawing units), profiles by their band."""
+    if not tol.random:
+        return 0.0
+    if tol.profile in ("polynomial", "periodic"):
+        return tol.half_width / np.sqrt(3.0)  # amplitude uniform in the band, a bound
+    return float(frozen_distribution(tol).std())
+
+
+@dataclass
+class Machines:
+    """A block of sampled machines.
+
+    Attributes
+    ----------
+    errors : ndarray, shape (n, S)
+        Values constant along the rail, mm and rad, in the study's source order.
+    rail : RailProfiles or None
+        The rail's running errors where they vary along the travel.
+    """
+
+    errors: np.ndarray
+    rail: RailProfiles | None
+
+
+class InputSpace:
+    """The random inputs of a study and their map from the unit hypercube.
+
+    Attributes
+    ----------
+    names : list of str
+        One per input: the source name, or ``source.amplitude``, ``source.c1``, ...,
+        ``source.phase`` for a profile's coefficients.
+    groups : list of str
+        The source each input belongs to (SALib groups).
+    """
+
+    def __init__(self, study):
+        self.study = study
+        rail = study.chain.rail_joint
+        self._rail_sources = rail.sources
+        self._travel = rail.travel_mm
+        self.names, self.groups, self._plan = [], [], []
+        for i, name in enumerate(study.sources):
+            tol = study.tolerances.get(name)
+            if tol is None:
+                continue
+            cols = [f"{name}.{c}" for c in self._coefficient_names(tol)]
+            dist = (
+                frozen_distribution(tol)
+                if tol.random and tol.profile in ("constant", "table")
+                else None
+            )
+            self._plan.append((i, tol, len(self.names), dist))
+            self.names += cols if len(cols) > 1 else [name] * len(cols)
+            self.groups += [name] * len(cols)
+        self.dimension = len(self.names)
+
+    @staticmethod
+    def _coefficient_names(tol: Tolerance):
+        if tol.profile == "polynomial":
+            return ["amplitude"] + [f"c{k}" for k in range(1, tol.degree + 1)]
+        if tol.profile == "periodic":
+            return ["amplitude", "phase"]
+        return ["value"] if tol.random else []
+
+    @property
+    def varies_along_rail(self) -> bool:
+        return any(t.profile != "constant" for _, t, _, _ in self._plan)
+
+    def map(self, u) -> Machines:
+        """Machines from unit samples ``u`` of shape (n, dimension), values in [0, 1)."""
+        u = np.atleast_2d(u)
+        n, scale = u.shape[0], self.study.scale
+        errors = np.zeros((n, len(self.study.sources)))
+        rail = RailProfiles(n, self._travel) if self.varies_along_rail else None
+        for i, tol, col, dist in self._plan:
+            values = self._values(tol, dist, u, col, n)
+            if rail is not None and tol.name in self._rail_sources:
+                self._add_to_rail(rail, self._rail_sources.index(tol.name), tol, values, scale[i])
+            else:
+                errors[:, i] = values * scale[i]
+        return Machines(errors, rail)
+
+    @staticmethod
+    def _values(tol: Tolerance, dist, u, col, n):
+        """Per machine: the value (drawing units) or the profile's coefficients."""
+        if not tol.random:
+            return np.full(n, tol.mean)
+        if tol.profile == "polynomial":
+            shape = 2.0 * u[:, col + 1 : col + 1 + tol.degree].T - 1.0
+            return scaled_legendre(shape, tol.half_width * u[:, col], tol.mean)
+        if tol.profile == "periodic":
+            return tol.half_width * u[:, col], 2.0 * np.pi * u[:, col + 1]
+        return dist.ppf(u[:, col])
+
+    @staticmethod
+    def _add_to_rail(rail: RailProfiles, component, tol: Tolerance, values, scale):
+        if tol.profile == "polynomial":
+            rail.add_polynomial(component, values * scale)
+        elif tol.profile == "periodic":
+            amplitude, phase = values
+            rail.add_constant(component, tol.mean * scale)
+            rail.add_periodic(component, amplitude * scale, phase, tol.period_mm)
+        else:
+            rail.add_constant(component, values * scale)
+            if tol.profile == "table":
+                rail.add_table(component, tol.table[:, 0], tol.table[:, 1] * scale)
