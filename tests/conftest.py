@@ -43,3 +43,18 @@ def cli():
         return runner.invoke(app, [str(a) for a in args])
 
     return run
+
+
+@pytest.fixture
+def with_tolerances(paper_text, write_study):
+    """A copy of the paper study with its [tolerances] replaced by ``body``."""
+    import tolalloc
+
+    def make(body, name="study.toml", replace=()):
+        text = paper_text.split("[tolerances]")[0]
+        for old, new in replace:
+            assert old in text, old
+            text = text.replace(old, new)
+        return tolalloc.load_study(write_study(text + "[tolerances]\n" + body, name))
+
+    return make

@@ -11,11 +11,14 @@ from scipy.spatial.transform import Rotation
 
 def _joint_errors(errors, k):
     e = errors[6 * k : 6 * k + 6]
+
     return e[:3], Rotation.from_euler("xyz", e[3:]).as_matrix()
 
 
 def object_point_in_camera(spec, errors, p, q):
-    """spec: dict(object=[(name, offset, prismatic)], camera=[...]); errors (S,) mm/rad."""
+    """spec: dict(object=[(name, offset, prismatic)], camera=[...]); errors (S,) mm/rad,
+    or a function of the rail position q returning them."""
+    errors = errors(q) if callable(errors) else errors
     v = np.array([p[0], p[1], 0.0])
     n_obj = len(spec["object"])
     for k in reversed(range(n_obj)):  # object frame up to the base
@@ -37,10 +40,10 @@ def crossing(spec, errors, p, travel=(-1000.0, 1000.0)):
     return brentq(lambda q: object_point_in_camera(spec, errors, p, q)[0], *travel, xtol=1e-14)
 
 
-def image(spec, camera, errors, p):
+def image(spec, camera, errors, p, n_sources=None):
     """Image (x object mm, y image mm) of object point p on one machine."""
     f, k1 = camera
-    zero = np.zeros_like(errors)
+    zero = np.zeros(n_sources if callable(errors) else len(errors))
     q = crossing(spec, errors, p)
     # Nominal machine: rail position is affine in object x; invert it for image x.
     q0, q1 = crossing(spec, zero, (0.0, p[1])), crossing(spec, zero, (1.0, p[1]))
@@ -50,7 +53,7 @@ def image(spec, camera, errors, p):
     return x_img, f * w + k1 * f * w**3
 
 
-def image_error(spec, camera, errors, p):
-    zero = np.zeros_like(errors)
-    a, b = image(spec, camera, errors, p), image(spec, camera, zero, p)
+def image_error(spec, camera, errors, p, n_sources=None):
+    zero = np.zeros(n_sources if callable(errors) else len(errors))
+    a, b = image(spec, camera, errors, p, n_sources), image(spec, camera, zero, p)
     return a[0] - b[0], a[1] - b[1]

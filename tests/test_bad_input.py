@@ -126,3 +126,61 @@ def test_console_script_prints_no_traceback(tmp_path):
     assert proc.returncode == 2
     assert "Traceback" not in proc.stderr + proc.stdout
     assert "bad.toml" in proc.stderr and proc.stdout == ""
+
+
+PROFILE_CASES = {
+    "unknown_distribution": ('eps15y = { band = 20, distribution = "cauchy" }', "distribution"),
+    "unknown_profile": ('delta23sy = { band = 3, profile = "spline" }', "profile"),
+    "zero_band": ("eps15y = 0", "greater than zero"),
+    "empty_asymmetric_band": ("eps15y = { band = [2, 2] }", "lower < upper"),
+    "shift_outside_band": ("eps15y = { band = 20, shift = 25 }", "outside"),
+    "profile_on_static_source": ('eps15y = { band = 3, profile = "polynomial" }', "guide rail"),
+    "periodic_without_period": ('delta23sx = { band = 3, profile = "periodic" }', "period_mm"),
+    "polynomial_degree": ('delta23sy = { band = 3, profile = "polynomial", degree = 0 }', "degree"),
+    "table_missing": ('eps23sy = { profile = "table", table = "nope.csv" }', "nope.csv"),
+    "table_short": ('eps23sy = { profile = "table", table = "short.csv" }', "at least two rows"),
+    "table_not_covering": ('eps23sy = { profile = "table", table = "part.csv" }', "whole travel"),
+    "table_unordered": ('eps23sy = { profile = "table", table = "unordered.csv" }', "increasing"),
+    "table_text": ('eps23sy = { profile = "table", table = "text.csv" }', "row 2"),
+    "table_columns": ('eps23sy = { profile = "table", table = "columns.csv" }', "value"),
+}
+TABLES = {
+    "short.csv": "position_mm,value\n0,1\n",
+    "part.csv": "position_mm,value\n-100,0\n100,1\n",
+    "unordered.csv": "position_mm,value\n-200,0\n200,1\n100,2\n",
+    "text.csv": "position_mm,value\n-200,0\n200,x\n",
+    "columns.csv": "position_mm,height\n-200,0\n200,1\n",
+}
+
+
+@pytest.mark.parametrize("case", sorted(PROFILE_CASES))
+def test_malformed_tolerance(case, cli, paper_text, write_study, tmp_path):
+    line, expected = PROFILE_CASES[case]
+    for name, text in TABLES.items():
+        (tmp_path / name).write_text(text)
+    name = line.split(" = ")[0]
+    text = re.sub(rf"^{name} = .*$", line, paper_text, count=1, flags=re.M)
+    assert line in text
+    path = write_study(text)
+    before = sorted(p.name for p in tmp_path.iterdir())
+    result = cli("simulate", path, "--samples", "100")
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    assert expected in result.output and name in result.output, result.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == before
+
+
+@pytest.mark.parametrize("samples", ["0", "-5", "1.5", "many", "1e-3"])
+def test_bad_sample_count(cli, paper, samples):
+    result = cli("simulate", paper.path, "--samples", samples)
+    assert (
+        result.exit_code == 2 and "--samples" in result.output and "Traceback" not in result.output
+    )
+
+
+def test_no_tolerances_to_vary(cli, paper_text, write_study):
+    path = write_study(
+        paper_text.split("[tolerances]")[0] + "[tolerances]\neps15y = { value = 3 }\n"
+    )
+    result = cli("simulate", path, "--samples", "100")
+    assert result.exit_code == 2 and "no tolerances to vary" in result.output

@@ -132,3 +132,31 @@ def test_single_linear_source_is_exact(paper):
     ex, ey = paper.model.image_error(e, paper.field_mm)
     np.testing.assert_allclose(ex, 0.123, rtol=1e-12)
     np.testing.assert_allclose(ey, 0.0, atol=1e-15)
+
+
+def test_rail_profile_on_a_camera_that_rides_the_rail():
+    """Varying rail errors in the camera branch, against the brentq reference."""
+    from tolalloc.profiles import RailProfiles
+
+    model = ErrorModel(as_chain(CAMERA_RIDES), CAMERA)
+    rng = np.random.default_rng(8)
+    n, S = 2, len(model.sources)
+    static = random_errors(rng, n, S)
+    cols = model._rail_columns
+    static[:, cols] = 0.0
+    rail = RailProfiles(n, (-500.0, 500.0))
+    rail.add_polynomial(1, rng.normal(size=(4, n)) * 0.01)  # delta y straightness, mm
+    rail.add_periodic(4, np.full(n, 2e-4), rng.uniform(0, 6, n), 37.0)  # pitch, rad
+    rail.add_constant(5, np.full(n, 1e-4))
+    ex, ey = model.image_error(static, POINTS, rail)
+    for i in range(n):
+
+        def errors_at(q, i=i):
+            e = static[i].copy()
+            e[cols] += [np.broadcast_to(c, (n, 1))[i, 0] for c in rail(np.full((n, 1), q))]
+            return e
+
+        for j, p in enumerate(POINTS):
+            rx, ry = reference.image_error(CAMERA_RIDES, (72.0, 8.64e-3), errors_at, p, S)
+            assert ex[i, j] == pytest.approx(rx, abs=1e-11)
+            assert ey[i, j] == pytest.approx(ry, abs=1e-11)

@@ -18,10 +18,10 @@ from .camera import LineScanCamera
 from .chain import Chain
 from .transforms import generator_action, invert, rotate_xyz
 
-#: Newton steps of the crossing solve once rail errors vary with rail position.
-#: Each step multiplies the error in q by the profiles' slope along the travel
-#: (1e-5 for straightness, 3e-3 for a 5 um lead error of 10 mm period), so four
-#: leave < 1e-12 mm; the count is fixed so results never depend on the batch.
+#: Steps of the crossing solve once rail errors vary with rail position: one
+#: Newton step with the profile-free slope, then secant steps, which converge
+#: superlinearly even where a steep pitch profile tilts the slope by percent.
+#: The count is fixed so that results never depend on the batch.
 NEWTON_STEPS = 4
 
 
@@ -104,10 +104,18 @@ class ErrorModel:
         def camera(v, i):
             return a[i][0] * v[0] + a[i][1] * v[1] + a[i][2] * v[2] + a[i][3]
 
-        slope = (1.0 if branch == "object" else -1.0) * a[0][0]  # d x_c / d q, no profiles
-        q = -camera(w, 0) / slope
-        for _ in range(NEWTON_STEPS):
-            q = q - camera(rail_frame(q), 0) / slope
+        nominal = (1.0 if branch == "object" else -1.0) * a[0][0]  # d x_c / d q, no profiles
+        q_prev = -camera(w, 0) / nominal
+        f_prev = camera(rail_frame(q_prev), 0)
+        q = q_prev - f_prev / nominal
+        for _ in range(NEWTON_STEPS - 1):
+            f = camera(rail_frame(q), 0)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                secant = (f - f_prev) / (q - q_prev)
+            # Near convergence the secant is rounding noise: fall back to the nominal slope.
+            usable = np.abs(secant / nominal - 1.0) < 0.5
+            q_prev, f_prev = q, f
+            q = q - f / np.where(usable, secant, nominal)
         v = rail_frame(q)
         return q, camera(v, 1), camera(v, 2)
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from ._reader import Reader
 from .csvio import read_numeric_csv
+from .errors import TolallocError
 
 DISTRIBUTIONS = ("normal", "uniform", "triangular", "truncnormal")
 PROFILES = ("constant", "polynomial", "periodic", "table")
@@ -185,9 +186,13 @@ def _parse_profile(r: Reader, name, entry, defaults, rail) -> Tolerance:
 def _read_table(r: Reader, entry, loc, rail) -> np.ndarray:
     rel = r.string(entry, "table", loc)
     path = Path(r.path).parent / rel
-    df = read_numeric_csv(path, ("position_mm", "value"), required=("position_mm", "value"))
-    table = df[["position_mm", "value"]].to_numpy()
     where = f"{loc}.table ({path})"
+    try:
+        df = read_numeric_csv(path, ("position_mm", "value"), required=("position_mm", "value"))
+    except TolallocError as exc:
+        column = f"column {exc.key}: " if exc.key else ""
+        r.fail(where, f"{column}{exc.detail}")
+    table = df[["position_mm", "value"]].to_numpy()
     if len(table) < 2:
         r.fail(where, "expected at least two rows of position_mm, value")
     if np.any(np.diff(table[:, 0]) <= 0):
