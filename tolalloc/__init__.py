@@ -16,6 +16,7 @@ from .errors import TolallocError
 from .evaluate import evaluate
 from .montecarlo import simulate
 from .sensitivity import jacobian_px, sensitivity_table
+from .sobol import sobol
 from .study import Study, load_study
 
 try:
@@ -31,5 +32,6 @@ __all__ = [
     "load_study",
     "sensitivity_table",
     "simulate",
+    "sobol",
     "__version__",
 ]

@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import Annotated
 
+import numpy as np
 import typer
 from rich.console import Console
 from rich.markup import escape
@@ -158,6 +159,132 @@ def simulate(
     t.add_row("Cpk (field min)", *("-" if r["cpk"] is None else f"{r['cpk']:.2f}" for r in dirs))
     out.print(t)
     out.print("WC, RSS, Bender: first-order stacks at their worst field point.", style="dim")
+
+
+def parse_point(text: str | None):
+    if text is None:
+        return None
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise TolallocError(f"expected X_MM,Y_MM, got {text!r}", key="--point") from None
+    return x, y
+
+
+@app.command()
+@user_errors
+def sobol(
+    study: StudyArg,
+    samples: Annotated[int, typer.Option("--samples", help="SALib's N, a power of two.")] = 4096,
+    seed: SeedOpt = 0,
+    groups: Annotated[
+        str, typer.Option("--groups", help="Rank each 'source' or each 'joint'.")
+    ] = "source",
+    second_order: Annotated[
+        bool, typer.Option("--second-order", help="Also second-order indices.")
+    ] = False,
+    point: Annotated[
+        str | None,
+        typer.Option("--point", help="X_MM,Y_MM: rank the signed errors at one field point."),
+    ] = None,
+    as_json: JsonOpt = False,
+):
+    """Sobol indices (SALib): which error sources drive the image error over their bands."""
+    from .sobol import check_power_of_two
+    from .sobol import sobol as run
+
+    check_power_of_two(samples)
+    s = load_study(study)
+    result = run(s, samples, seed, groups, second_order, parse_point(point))
+    if as_json:
+        emit_json(result.to_dict())
+        return
+    df = result.to_pandas()
+    out.print(
+        f"[bold]{s.name}[/]: Sobol indices, N = {samples}, {result.evaluations} model runs "
+        f"({result.timing['total_s']:.1f} s, {result.timing['model_s']:.1f} s in the model)",
+        highlight=False,
+    )
+    for name in result.outputs:
+        part = df[df.output == name]
+        t = Table(title=f"{name}: {result.to_dict()['descriptions'][name]}")
+        for col in (groups, "S1", "+-", "ST", "+- ", ""):
+            t.add_column(col, justify="left" if col in (groups, "") else "right")
+        for r in part.itertuples():
+            note = "ST ~ 0" if r.ST_zero else ("S1 ~ 0" if r.S1_zero else "")
+            t.add_row(
+                r.name, f"{r.S1:.3f}", f"{r.S1_conf:.3f}", f"{r.ST:.3f}", f"{r.ST_conf:.3f}", note
+            )
+        out.print(t)
+    out.print("~ 0: the 95 % interval covers zero (not distinguishable from zero).", style="dim")
+
+
+@app.command()
+@user_errors
+def validate(
+    study: StudyArg,
+    measurements: Annotated[
+        Path,
+        typer.Option("--measurements", help="CSV: source, value, x_mm, y_mm, x_px and/or y_px."),
+    ],
+    threshold: Annotated[
+        float, typer.Option("--threshold", help="Flag deviations beyond this, percent.")
+    ] = 5.0,
+    as_json: JsonOpt = False,
+):
+    """Sensitivities measured on a machine (paper eq. 19) against the model's."""
+    from .validation import read_measurements
+    from .validation import validate as run
+
+    s = load_study(study)
+    df = run(s, read_measurements(s, measurements), threshold, str(measurements))
+    if as_json:
+        from .jsonable import clean, records
+
+        worst = df.deviation_pct.abs().max()
+        emit_json(
+            {
+                "worst_deviation_pct": clean(worst),
+                "threshold_pct": threshold,
+                "sensitivities": records(df),
+            }
+        )
+        return
+    t = Table(title=f"{s.name}: measured against predicted sensitivity")
+    for col in (
+        "source",
+        "dir",
+        "x_mm",
+        "y_mm",
+        "n",
+        "measured",
+        "+-",
+        "predicted",
+        "unit",
+        "dev %",
+        "",
+    ):
+        t.add_column(col, justify="left" if col in ("source", "dir", "unit", "") else "right")
+    for r in df.itertuples():
+        dev = "-" if np.isnan(r.deviation_pct) else f"{r.deviation_pct:+.2f}"
+        t.add_row(
+            r.source,
+            r.direction,
+            f"{r.x_mm:g}",
+            f"{r.y_mm:g}",
+            str(r.n),
+            f"{r.measured:.5g}",
+            f"{r.measured_se:.2g}",
+            f"{r.predicted:.5g}",
+            r.unit,
+            dev,
+            "FLAG" if r.flagged else "",
+        )
+    out.print(t)
+    worst = df.deviation_pct.abs().max()
+    out.print(
+        f"worst deviation {worst:.2f} % (flag beyond {threshold:g} %; the paper's machine: 2.38 %)"
+    )
 
 
 def main():

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from .streaming import HIST_PER_DECADE, bin_edges
+from .streaming import bin_edges
 
 
 def _coarse_histogram(counts, top, bins=60):
@@ -58,4 +58,24 @@ def _field_map(fig, ax, result, i, d):
     ax.set_title(f"distortion field, {d}: spread (colour), mean (arrows)")
 
 
-__all__ = ["plot_simulation", "HIST_PER_DECADE"]
+def plot_sobol(result, top=12) -> Figure:
+    """Bars of S1 and ST with their confidence intervals, the top sources per output."""
+    df = result.to_pandas()
+    outputs = result.outputs
+    fig = Figure(figsize=(4.2 * len(outputs), 0.35 * top + 1.8), layout="constrained")
+    axes = np.atleast_1d(fig.subplots(1, len(outputs), sharex=True))
+    for ax, out in zip(axes, outputs, strict=True):
+        part = df[df.output == out].head(top)[::-1]
+        y = np.arange(len(part))
+        ax.barh(
+            y + 0.2, part.ST, 0.38, xerr=part.ST_conf, label="total (ST)", color="C0", capsize=2
+        )
+        ax.barh(
+            y - 0.2, part.S1, 0.38, xerr=part.S1_conf, label="first (S1)", color="C1", capsize=2
+        )
+        ax.set_yticks(y, part.name)
+        ax.axvline(0, color="k", lw=0.8)
+        ax.set_title(f"Sobol indices: {out}")
+        ax.set_xlabel("share of variance")
+    axes[0].legend(loc="lower right", frameon=False)
+    return fig

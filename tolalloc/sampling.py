@@ -102,7 +102,8 @@ class InputSpace:
 
     def map(self, u) -> Machines:
         """Machines from unit samples ``u`` of shape (n, dimension), values in [0, 1)."""
-        u = np.atleast_2d(u)
+        # Keep inverse CDFs finite: a generator may return exactly 0.
+        u = np.clip(np.atleast_2d(u), 2.0**-53, 1.0 - 2.0**-53)
         n, scale = u.shape[0], self.study.scale
         errors = np.zeros((n, len(self.study.sources)))
         rail = RailProfiles(n, self._travel) if self.varies_along_rail else None

@@ -1,0 +1,249 @@
+"""Global sensitivity: Sobol indices over the tolerance bands, with SALib.
+
+SALib's Sobol sampler gives points in the unit hypercube; they go through the
+same :class:`~tolalloc.sampling.InputSpace` as the Monte Carlo draws, so the
+model sees exactly the study's distributions and rail profiles. A profile's
+several random coefficients form one SALib group named after its source.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+import pandas as pd
+from SALib.analyze import sobol as salib_analyze
+from SALib.sample import sobol as salib_sample
+
+from .errors import TolallocError
+from .jsonable import records
+from .montecarlo import BLOCK_SIZE, default_workers, pixel_errors
+from .sampling import InputSpace
+
+OUTPUTS = {
+    "x": "worst |x error| over the field, px",
+    "y": "worst |y error| over the field, px",
+    "combined": "worst over the field of max(|x error| / budget x, |y error| / budget y)",
+}
+POINT_OUTPUTS = {"x": "x error at the point, px", "y": "y error at the point, px"}
+RESAMPLES = 100
+CONF_LEVEL = 0.95
+
+
+def check_power_of_two(n) -> int:
+    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 2 or n & (n - 1):
+        raise TolallocError(
+            f"Sobol sampling needs a power of two for N (e.g. 1024, 4096), got {n!r}",
+            key="--samples",
+        )
+    return int(n)
+
+
+def sobol_indices(names, groups, model, n, seed=0, second_order=False):
+    """Sobol indices of ``model`` over the unit hypercube (SALib sample and analyze).
+
+    Parameters
+    ----------
+    names : list of str
+        One per input dimension.
+    groups : list of str or None
+        The group of each input (indices are per group), or None.
+    model : callable
+        ``model(u)`` maps unit samples (k, D) to a dict of outputs, each (k,).
+    n : int
+        SALib's base sample size N, a power of two.
+
+    Returns
+    -------
+    indices : dict
+        Per output, SALib's result dict (``S1``, ``S1_conf``, ``ST``, ``ST_conf``
+        and, with ``second_order``, ``S2``, ``S2_conf``) and ``names``.
+    timing : dict
+        Seconds spent sampling, evaluating the model and analysing.
+    """
+    n = check_power_of_two(n)
+    problem = {"num_vars": len(names), "names": list(names), "bounds": [[0.0, 1.0]] * len(names)}
+    if groups is not None and len(set(groups)) < len(groups):
+        problem["groups"] = list(groups)
+    t0 = time.perf_counter()
+    u = salib_sample.sample(problem, n, calc_second_order=second_order, seed=seed)
+    t1 = time.perf_counter()
+    outputs = model(u)
+    t2 = time.perf_counter()
+    # SALib's bootstrap treats a seed of 0 as "unseeded": derive a nonzero one.
+    boot_seed = int(np.random.SeedSequence(seed).generate_state(1)[0]) + 1
+    result = {}
+    for key, y in outputs.items():
+        if not np.std(y) > 0:
+            raise TolallocError(f"output {key!r} does not vary over the bands; nothing to rank")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)
+            r = salib_analyze.analyze(
+                problem,
+                y,
+                calc_second_order=second_order,
+                num_resamples=RESAMPLES,
+                conf_level=CONF_LEVEL,
+                seed=boot_seed,
+            )
+        result[key] = dict(r) | {"names": problem.get("groups") and _unique(groups) or list(names)}
+    t3 = time.perf_counter()
+    return result, {"sample_s": t1 - t0, "model_s": t2 - t1, "analyze_s": t3 - t2}
+
+
+def _unique(items):
+    return list(dict.fromkeys(items))
+
+
+def study_model(study, space: InputSpace, point=None, workers=None):
+    """Unit samples to the study's outputs, evaluated block by block in threads."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    budget = np.array([study.budget.x_px, study.budget.y_px])
+    point_index = None if point is None else _nearest_point(study, point)
+
+    def block(u):
+        err = pixel_errors(study, space.map(u))  # (2, k, m)
+        if point_index is not None:
+            return np.stack([err[0, :, point_index], err[1, :, point_index]])
+        worst = np.abs(err).max(axis=2)
+        combined = (np.abs(err) / budget[:, None, None]).max(axis=(0, 2))
+        return np.vstack([worst, combined[None]])
+
+    def model(u):
+        chunks = [u[i : i + BLOCK_SIZE] for i in range(0, len(u), BLOCK_SIZE)]
+        with ThreadPoolExecutor(workers or default_workers()) as pool:
+            out = np.concatenate(list(pool.map(block, chunks)), axis=1)
+        keys = POINT_OUTPUTS if point_index is not None else OUTPUTS
+        return dict(zip(keys, out, strict=True))
+
+    return model
+
+
+def _nearest_point(study, point):
+    d = np.hypot(*(study.field_mm - np.asarray(point, dtype=float)).T)
+    i = int(np.argmin(d))
+    if d[i] > 1e-9:
+        raise TolallocError(
+            f"point {tuple(point)} is not a field point of the study", key="--point"
+        )
+    return i
+
+
+def joint_groups(study, space: InputSpace):
+    joint_of = {s: j.name for j in study.chain.joints for s in j.sources}
+    return [joint_of[g] for g in space.groups]
+
+
+def sobol(
+    study, samples=4096, seed=0, groups="source", second_order=False, point=None, workers=None
+):
+    """Sobol indices of the study's worst-over-field errors (or at one ``point``).
+
+    Parameters
+    ----------
+    samples : int
+        SALib's N, a power of two; the model runs N (G + 2) machines for G
+        groups, N (2G + 2) with ``second_order``.
+    groups : {"source", "joint"}
+        Rank sources (a profile's coefficients together) or whole joints.
+    point : (float, float), optional
+        A field point (mm): rank the signed x and y errors there instead.
+
+    Returns
+    -------
+    SobolResult
+    """
+    if groups not in ("source", "joint"):
+        raise TolallocError(f"expected 'source' or 'joint', got {groups!r}", key="--groups")
+    space = InputSpace(study)
+    if space.dimension == 0:
+        raise TolallocError("the study has no tolerances to vary", str(study.path), "[tolerances]")
+    group_names = space.groups if groups == "source" else joint_groups(study, space)
+    t = time.perf_counter()
+    model = study_model(study, space, point, workers)
+    indices, timing = sobol_indices(space.names, group_names, model, samples, seed, second_order)
+    timing["total_s"] = time.perf_counter() - t
+    return SobolResult(study, indices, samples, seed, groups, second_order, point, timing)
+
+
+class SobolResult:
+    """Sobol indices per output; ``to_pandas()`` for the table, ``plot()`` for bars."""
+
+    def __init__(self, study, indices, samples, seed, groups, second_order, point, timing):
+        self.study, self.indices, self.samples, self.seed = study, indices, samples, seed
+        self.groups, self.second_order, self.point, self.timing = (
+            groups,
+            second_order,
+            point,
+            timing,
+        )
+        self.outputs = list(indices)
+
+    @property
+    def evaluations(self) -> int:
+        g = len(next(iter(self.indices.values()))["names"])
+        return self.samples * ((2 * g + 2) if self.second_order else (g + 2))
+
+    def to_pandas(self) -> pd.DataFrame:
+        """One row per output and source (or joint), sorted by ST within each output.
+
+        ``S1_zero`` / ``ST_zero`` mark indices whose interval covers zero: not
+        distinguishable from zero (the estimate is shown as it is, not clipped).
+        """
+        frames = []
+        for out, r in self.indices.items():
+            df = pd.DataFrame(
+                {
+                    "output": out,
+                    "name": r["names"],
+                    "S1": r["S1"],
+                    "S1_conf": r["S1_conf"],
+                    "ST": r["ST"],
+                    "ST_conf": r["ST_conf"],
+                }
+            )
+            df["S1_zero"] = np.abs(df.S1) <= df.S1_conf
+            df["ST_zero"] = np.abs(df.ST) <= df.ST_conf
+            frames.append(df.sort_values("ST", ascending=False, kind="stable"))
+        return pd.concat(frames, ignore_index=True)
+
+    def second_order_to_pandas(self) -> pd.DataFrame:
+        rows = []
+        for out, r in self.indices.items():
+            names = r["names"]
+            for i in range(len(names)):
+                for j in range(i + 1, len(names)):
+                    rows.append(
+                        {
+                            "output": out,
+                            "a": names[i],
+                            "b": names[j],
+                            "S2": r["S2"][i, j],
+                            "S2_conf": r["S2_conf"][i, j],
+                        }
+                    )
+        return pd.DataFrame(rows)
+
+    def to_dict(self) -> dict:
+        df = self.to_pandas()
+        out = {
+            "output": self.outputs,
+            "descriptions": {
+                k: (POINT_OUTPUTS if self.point else OUTPUTS)[k] for k in self.outputs
+            },
+            "samples": self.samples,
+            "evaluations": self.evaluations,
+            "seed": self.seed,
+            "groups": self.groups,
+            "indices": records(df),
+        }
+        if self.second_order:
+            out["second_order"] = records(self.second_order_to_pandas())
+        return out
+
+    def plot(self, top=12):
+        from .plots import plot_sobol
+
+        return plot_sobol(self, top)

@@ -1,0 +1,135 @@
+"""The paper's validation experiment (sec. 4.2, eq. 19): sensitivities measured
+on a real machine against the model's.
+
+For each source and key point the slope of the measured pixel coordinate
+against the source's set value is fitted by least squares and converted to
+model units (x: object mm per line via the scan pitch; y: image-plane mm per
+pixel via the pixel pitch), then compared with the first-order sensitivity.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+from scipy import stats
+
+from .errors import TolallocError
+
+THRESHOLD_PCT = 5.0
+_COLUMNS = ("source", "value", "x_mm", "y_mm", "x_px", "y_px")
+
+
+def read_measurements(study, path) -> pd.DataFrame:
+    """The measurement CSV: one row per image taken (repeats allowed).
+
+    Columns ``source`` (a source name), ``value`` (its set error, drawing units),
+    ``x_mm``, ``y_mm`` (the key point on the object) and ``x_px`` and/or ``y_px``
+    (the key point's measured image coordinate, pixels).
+    """
+    path = str(path)
+    try:
+        df = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False)
+    except FileNotFoundError:
+        raise TolallocError("file not found", path) from None
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise TolallocError(f"not a readable CSV file ({exc})", path) from None
+    df.columns = [c.strip() for c in df.columns]
+    for col in df.columns:
+        if col not in _COLUMNS:
+            raise TolallocError(f"unknown column; expected {', '.join(_COLUMNS)}", path, col)
+    for col in ("source", "value", "x_mm", "y_mm"):
+        if col not in df.columns:
+            raise TolallocError("missing required column", path, col)
+    if "x_px" not in df.columns and "y_px" not in df.columns:
+        raise TolallocError("missing column: give x_px, y_px or both", path, "x_px")
+    if len(df) == 0:
+        raise TolallocError("no data rows", path)
+    df["source"] = df["source"].str.strip()
+    unknown = sorted(set(df.source) - set(study.sources))
+    if unknown:
+        row = int(np.argmax(df.source == unknown[0]))
+        raise TolallocError(f"row {row + 1}: unknown source {unknown[0]!r}", path, "source")
+    for col in [c for c in _COLUMNS[1:] if c in df.columns]:
+        text = df[col].str.strip()
+        values = pd.to_numeric(text, errors="coerce")
+        bad = ~np.isfinite(values.to_numpy(dtype=float))
+        if col.endswith("_px"):
+            bad &= text != ""  # a key point may be measured in one direction only
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise TolallocError(
+                f"row {i + 1}: expected a finite number, got {df[col].iloc[i]!r}", path, col
+            )
+        df[col] = values.astype(float)
+    return df
+
+
+def validate(
+    study, measurements: pd.DataFrame, threshold_pct=THRESHOLD_PCT, path=None
+) -> pd.DataFrame:
+    """Measured against predicted sensitivity, per source, key point and direction.
+
+    Returns
+    -------
+    DataFrame
+        ``source``, ``direction``, ``x_mm``, ``y_mm``, ``n`` (images), ``measured``
+        and ``measured_se`` (its standard error) and ``predicted``, both in model
+        units (mm/mm or mm/rad; y in image-plane mm), ``unit``, ``measured_px``
+        (pixels per drawing unit), ``deviation_pct`` and ``flagged`` (deviation
+        beyond ``threshold_pct``, or a significant slope where none is predicted).
+    """
+    rows = []
+    pitch = {"x": study.camera.scan_pitch_mm, "y": study.camera.pixel_pitch_mm}
+    for (source, x, y), group in measurements.groupby(["source", "x_mm", "y_mm"], sort=False):
+        i = study.sources.index(source)
+        if group["value"].nunique() < 2:
+            raise TolallocError(
+                f"source {source!r} at key point ({x:g}, {y:g}) was set to a single value; "
+                "a slope needs at least two different values",
+                path,
+                "value",
+            )
+        J = study.model.jacobian(np.array([[x, y]]))[:, 0, i]
+        for d, direction in enumerate("xy"):
+            column = f"{direction}_px"
+            if column not in group or group[column].isna().all():
+                continue
+            rows_d = group[group[column].notna()]
+            if rows_d["value"].nunique() < 2:
+                raise TolallocError(
+                    f"{column} of {source!r} at ({x:g}, {y:g}) is measured at a single value",
+                    path,
+                    column,
+                )
+            fit = stats.linregress(rows_d["value"], rows_d[column])
+            to_model = pitch[direction] / study.scale[i]
+            rows.append(
+                _row(
+                    source, direction, x, y, len(rows_d), fit, to_model, J[d], study, threshold_pct
+                )
+            )
+    return pd.DataFrame(rows)
+
+
+def _row(source, direction, x, y, n, fit, to_model, predicted, study, threshold_pct):
+    measured, se = fit.slope * to_model, fit.stderr * to_model
+    if predicted != 0:
+        deviation = 100.0 * (measured - predicted) / predicted
+        flagged = abs(deviation) > threshold_pct
+    else:
+        deviation, flagged = float("nan"), abs(measured) > 3.0 * se
+    return {
+        "source": source,
+        "direction": direction,
+        "x_mm": x,
+        "y_mm": y,
+        "n": n,
+        "measured": measured,
+        "measured_se": se,
+        "predicted": predicted,
+        "unit": "mm/mm" if source.startswith("delta") else "mm/rad",
+        "measured_px": fit.slope,
+        "px_unit": f"px/{study.drawing_units(source)}",
+        "deviation_pct": deviation,
+        "flagged": bool(flagged),
+    }
