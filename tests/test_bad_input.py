@@ -32,7 +32,7 @@ CASES = {
         lambda t: edit(t, "focal_length_mm = 72.0", "focal_length_mm = -72.0"),
         "positive",
     ),
-    "negative_band": (lambda t: edit(t, "eps15y = 20", "eps15y = -20"), "eps15y.band"),
+    "negative_band": (lambda t: edit(t, "delta12x = 10", "delta12x = -10"), "delta12x.band"),
     "nan": (lambda t: edit(t, "k1 = 8.64e-3", "k1 = nan"), "[camera] k1"),
     "inf": (lambda t: edit(t, "pixel_pitch_mm = 0.007", "pixel_pitch_mm = inf"), "pixel_pitch_mm"),
     "string_for_number": (

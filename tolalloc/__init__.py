@@ -10,19 +10,13 @@ figures::
     tolalloc.simulate(study, 100_000).plot()   # Monte Carlo yield and distortion field
 """
 
-from importlib.metadata import PackageNotFoundError, version
-
 from .errors import TolallocError
 from .evaluate import evaluate
 from .montecarlo import simulate
 from .sensitivity import jacobian_px, sensitivity_table
 from .sobol import sobol
 from .study import Study, load_study
-
-try:
-    __version__ = version("tolalloc")
-except PackageNotFoundError:  # running from a source tree
-    __version__ = "0+unknown"
+from .version import __version__
 
 __all__ = [
     "Study",

@@ -287,5 +287,165 @@ def validate(
     )
 
 
+def parse_sweep(text: str):
+    try:
+        lo, hi, n = text.split(":")
+        lo, hi, n = float(lo), float(hi), int(n)
+    except ValueError:
+        raise TolallocError(
+            f"expected LO:HI:N (px, px, count), got {text!r}", key="--sweep"
+        ) from None
+    if not 0 < lo < hi or n < 2:
+        raise TolallocError(f"expected 0 < LO < HI and N >= 2, got {text!r}", key="--sweep")
+    return lo, hi, n
+
+
+@app.command()
+@user_errors
+def allocate(
+    study: StudyArg,
+    budget_x: Annotated[float | None, typer.Option("--budget-x", help="x budget, px.")] = None,
+    budget_y: Annotated[float | None, typer.Option("--budget-y", help="y budget, px.")] = None,
+    yield_target: Annotated[
+        float | None, typer.Option("--yield", help="Target yield, 0-1.")
+    ] = None,
+    method: Annotated[str | None, typer.Option("--method", help="rss or wc.")] = None,
+    out_file: Annotated[
+        Path | None, typer.Option("--out", help="Write the next revision here.")
+    ] = None,
+    sweep: Annotated[
+        str | None,
+        typer.Option("--sweep", help="LO:HI:N: cost against budget (px, both directions)."),
+    ] = None,
+    samples: Annotated[
+        int | None, typer.Option("--samples", help="Machines per verification.")
+    ] = None,
+    seed: SeedOpt = 0,
+    as_json: JsonOpt = False,
+):
+    """Cheapest tolerances that meet the pixel budget, verified by Monte Carlo."""
+    from . import allocation as al
+
+    _check_allocate_options(budget_x, budget_y, yield_target, method, samples, out_file)
+    s = load_study(study)
+    if sweep is not None:
+        df = al.sweep(s, *parse_sweep(sweep), method=method)
+        if as_json:
+            from .jsonable import records
+
+            emit_json(
+                {"method": df.attrs["method"], "solve_s": df.attrs["solve_s"], "sweep": records(df)}
+            )
+        else:
+            _print_sweep(df)
+        return
+    result = al.allocate(
+        s, budget_x, budget_y, yield_target, method, samples, seed, show_progress=True
+    )
+    if out_file is not None:
+        from .revisions import write_revision
+
+        write_revision(result, out_file)
+    if as_json:
+        emit_json(result.to_dict())
+    else:
+        _print_allocation(result, out_file)
+
+
+def _check_allocate_options(budget_x, budget_y, yield_target, method, samples, out_file):
+    for key, v in (("--budget-x", budget_x), ("--budget-y", budget_y)):
+        if v is not None and not v > 0:
+            raise TolallocError(f"expected a positive budget in px, got {v}", key=key)
+    if yield_target is not None and not 0 < yield_target < 1:
+        raise TolallocError(
+            f"expected a fraction between 0 and 1, got {yield_target}", key="--yield"
+        )
+    if method is not None and method not in ("rss", "wc"):
+        raise TolallocError(f"expected 'rss' or 'wc', got {method!r}", key="--method")
+    if samples is not None and samples <= 0:
+        raise TolallocError(
+            f"expected a positive number of samples, got {samples}", key="--samples"
+        )
+    if out_file is not None and out_file.exists():
+        raise TolallocError(
+            "exists already; it is never overwritten (choose another name)", str(out_file)
+        )
+
+
+def _print_sweep(df):
+    t = Table(title=f"cost against budget ({df.attrs['method']}, surrogate, no verification)")
+    for col in ("budget [px]", "cost", "status"):
+        t.add_column(escape(col), justify="right")
+    for r in df.itertuples():
+        t.add_row(
+            f"{r.budget_px:.4g}",
+            "-" if r.cost is None or r.cost != r.cost else f"{r.cost:.4g}",
+            r.status,
+        )
+    out.print(t)
+    out.print(f"{len(df)} solves in {df.attrs['solve_s']:.2f} s", style="dim")
+
+
+def _print_allocation(result, out_file):
+    df = result.to_pandas()
+    t = Table(title=f"allocation ({result.method}): current against proposed bands")
+    for col in ("source", "unit", "current +-", "proposed +-", "change", "cost now", "cost new"):
+        t.add_column(col, justify="left" if col in ("source", "unit", "change") else "right")
+    for r in df.itertuples():
+        change = "locked" if r.locked else r.change
+        t.add_row(
+            r.name,
+            r.unit,
+            f"{r.current_band:g}",
+            f"{r.proposed_band:g}",
+            change,
+            f"{r.cost_current:.3g}",
+            f"{r.cost_proposed:.3g}",
+        )
+    out.print(t)
+    lo, hi = result.yield_ci
+    out.print(
+        f"status [bold]{result.status}[/]: yield {100 * result.verified_yield:.3f} % "
+        f"(95 % CI {100 * lo:.3f} to {100 * hi:.3f} %, target {100 * result.yield_target:.2f} %) "
+        f"on {result.samples} machines; cost {result.cost:.4g} (was {result.cost_before:.4g}); "
+        f"{len(result.attempts)} Monte Carlo verifications, surrogate budget "
+        f"{result.surrogate_scale:.3g} x ({result.budget_px[0]:g}, {result.budget_px[1]:g}) px",
+        highlight=False,
+    )
+    if out_file is not None:
+        out.print(f"wrote {out_file}")
+
+
+@app.command()
+@user_errors
+def diff(
+    old: Annotated[Path, typer.Argument(help="Earlier revision (TOML).", show_default=False)],
+    new: Annotated[Path, typer.Argument(help="Later revision (TOML).", show_default=False)],
+    as_json: JsonOpt = False,
+):
+    """What changed between two revisions of a study, source by source."""
+    from .revisions import diff as run
+
+    df = run(load_study(old), load_study(new))
+    if as_json:
+        from .jsonable import clean, records
+
+        emit_json({k: clean(v) for k, v in df.attrs.items()} | {"sources": records(df)})
+        return
+    t = Table(
+        title=f"{old} (rev {df.attrs['old_revision']}) -> {new} (rev {df.attrs['new_revision']})"
+    )
+    for col in ("source", "unit", "old +-", "new +-", "change", "cost change"):
+        t.add_column(col, justify="left" if col in ("source", "unit", "change") else "right")
+    for r in df[df.change != "same"].itertuples():
+        fmt = lambda v: "-" if v is None or v != v else f"{v:g}"  # noqa: E731
+        t.add_row(r.name, r.unit, fmt(r.old_band), fmt(r.new_band), r.change, fmt(r.cost_change))
+    out.print(t)
+    same = int((df.change == "same").sum())
+    out.print(
+        f"{same} sources unchanged; cost {df.attrs['old_cost']:.4g} -> {df.attrs['new_cost']:.4g}"
+    )
+
+
 def main():
     app()

@@ -34,8 +34,10 @@ def standard_deviation(tol: Tolerance) -> float:
     """Standard deviation of a source's value (drawing units), profiles by their band."""
     if not tol.random:
         return 0.0
-    if tol.profile in ("polynomial", "periodic"):
-        return tol.half_width / np.sqrt(3.0)  # amplitude uniform in the band, a bound
+    if tol.profile == "periodic":
+        return tol.half_width / np.sqrt(6.0)  # E[A^2] E[sin^2] = t^2/3 * 1/2
+    if tol.profile == "polynomial":
+        return tol.half_width / np.sqrt(3.0)  # |value| <= A t with A uniform: a bound
     return float(frozen_distribution(tol).std())
 
 

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import re
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
@@ -23,9 +23,21 @@ from .camera import LineScanCamera
 from .chain import Chain, Joint
 from .errors import TolallocError
 from .model import ErrorModel
-from .tolerances import Tolerance, parse_tolerances
+from .tolerances import Tolerance, parse_cost_defaults, parse_tolerances
 
-_TOP = ("study", "units", "camera", "field", "chain", "defaults", "tolerances", "budget")
+_TOP = (
+    "study",
+    "units",
+    "camera",
+    "field",
+    "chain",
+    "defaults",
+    "tolerances",
+    "budget",
+    "costs",
+    "allocation",
+    "revision",
+)
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
@@ -36,6 +48,81 @@ class Budget:
     x_px: float
     y_px: float
     yield_target: float = 0.9973
+
+
+SERIES = {  # ISO 3 preferred numbers, one decade
+    "R5": (1.0, 1.6, 2.5, 4.0, 6.3),
+    "R10": (1.0, 1.25, 1.6, 2.0, 2.5, 3.15, 4.0, 5.0, 6.3, 8.0),
+    "R20": (
+        1.0,
+        1.12,
+        1.25,
+        1.4,
+        1.6,
+        1.8,
+        2.0,
+        2.24,
+        2.5,
+        2.8,
+        3.15,
+        3.55,
+        4.0,
+        4.5,
+        5.0,
+        5.6,
+        6.3,
+        7.1,
+        8.0,
+        9.0,
+    ),
+}
+REVISION_KEYS = (
+    "parent_revision",
+    "parent_sha256",
+    "date",
+    "method",
+    "budget_x_px",
+    "budget_y_px",
+    "yield_target",
+    "cost",
+    "verified_yield",
+    "yield_ci",
+    "samples",
+    "seed",
+    "surrogate_scale",
+    "tolalloc_version",
+)
+
+
+@dataclass(frozen=True)
+class AllocationSettings:
+    """The study's ``[allocation]`` table: how ``allocate`` (and ``review``) allocate.
+
+    Attributes
+    ----------
+    enabled : bool
+        Whether ``review`` runs an allocation.
+    method : {"rss", "wc"}
+    coverage : float
+        RSS: the stack is ``coverage * sqrt(sum (a_i sigma_i)^2)``.
+    samples : int
+        Monte Carlo machines per verification run.
+    step_linear, step_angular : float
+        Drawing steps the bands are rounded down to (drawing units).
+    series : str or None
+        Round down to a preferred-number series instead (R5, R10, R20).
+    loosest_factor : float
+        Default ``max`` of a band: this many times its current half-width.
+    """
+
+    enabled: bool = False
+    method: str = "rss"
+    coverage: float = 3.0
+    samples: int = 16384
+    step_linear: float = 1.0
+    step_angular: float = 1.0
+    series: str | None = None
+    loosest_factor: float = 10.0
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,6 +142,9 @@ class Study:
     tolerances: dict[str, Tolerance] = field(repr=False)
     budget: Budget = field(repr=False)
     document: dict = field(repr=False)
+    allocation: AllocationSettings = field(default_factory=AllocationSettings, repr=False)
+    costs: dict = field(default_factory=dict, repr=False)
+    record: dict = field(default_factory=dict, repr=False)
 
     @property
     def sources(self) -> list[str]:
@@ -76,6 +166,27 @@ class Study:
 
     def drawing_units(self, name: str) -> str:
         return self.units["linear" if name.startswith("delta") else "angular"]
+
+    def cost_of(self, name: str):
+        """The cost model of a source: its own, or its kind's default."""
+        tol = self.tolerances.get(name)
+        if tol is not None and tol.cost is not None:
+            return tol.cost
+        return self.costs["linear" if name.startswith("delta") else "angular"]
+
+    @property
+    def parent_path(self) -> Path | None:
+        """The parent revision's file, relative paths taken from this file's folder."""
+        return None if self.parent is None else (self.path.parent / self.parent)
+
+    def with_bands(self, half_widths: dict) -> Study:
+        """A copy whose named sources have new half-widths about their band centres."""
+        tolerances = dict(self.tolerances)
+        for name, t in half_widths.items():
+            tol = tolerances[name]
+            centre = 0.5 * (tol.lower + tol.upper)
+            tolerances[name] = replace(tol, lower=centre - t, upper=centre + t)
+        return replace(self, tolerances=tolerances)
 
 
 def load_study(path) -> Study:
@@ -109,6 +220,9 @@ def load_study(path) -> Study:
         tolerances=parse_tolerances(r, doc, chain.sources, chain.rail_joint),
         budget=_parse_budget(r, doc),
         document=doc,
+        allocation=_parse_allocation(r, doc),
+        costs=parse_cost_defaults(r, doc),
+        record=_parse_record(r, doc),
         **meta,
     )
     _check_geometry(r, study)
@@ -127,6 +241,32 @@ def _parse_meta(r: Reader, doc):
         "revision": r.string(t, "revision", "[study]", "A"),
         "parent": r.string(t, "parent", "[study]", None) if "parent" in t else None,
     }
+
+
+def _parse_allocation(r: Reader, doc) -> AllocationSettings:
+    t = r.table(doc, "allocation", "[allocation]", {})
+    w = "[allocation]"
+    r.keys(t, AllocationSettings.__dataclass_fields__, w)
+    d = AllocationSettings()
+    enabled = t.get("enabled", d.enabled)
+    if not isinstance(enabled, bool):
+        r.fail(f"{w} enabled", f"expected true or false, got {enabled!r}")
+    return AllocationSettings(
+        enabled=enabled,
+        method=r.string(t, "method", w, d.method, ("rss", "wc")),
+        coverage=r.number(t, "coverage", w, d.coverage, "positive"),
+        samples=r.integer(t, "samples", w, d.samples, minimum=1),
+        step_linear=r.number(t, "step_linear", w, d.step_linear, "positive"),
+        step_angular=r.number(t, "step_angular", w, d.step_angular, "positive"),
+        series=r.string(t, "series", w, None, SERIES) if "series" in t else None,
+        loosest_factor=r.number(t, "loosest_factor", w, d.loosest_factor, "positive"),
+    )
+
+
+def _parse_record(r: Reader, doc) -> dict:
+    t = r.table(doc, "revision", "[revision]", {})
+    r.keys(t, REVISION_KEYS, "[revision]")
+    return dict(t)
 
 
 def _parse_units(r: Reader, doc):

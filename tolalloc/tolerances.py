@@ -23,17 +23,23 @@ uniform random phase and an amplitude uniform within the band's half-width;
 interferometer) interpolated linearly, optionally plus a random constant drawn
 from ``band``. A table must cover the rail's whole ``travel_mm``.
 
+For allocation, an entry may also ``lock = true`` its band (a bought-in part,
+a settled drawing), bound it with ``min`` and ``max`` (half-widths, drawing
+units: the tightest the process holds, the loosest worth having) and give its
+own ``cost = { model = "spotts", B = 40 }`` (see :mod:`tolalloc.costs`).
+
 A source the table does not name is exactly zero.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from ._reader import Reader
+from .costs import CostModel, parse_cost
 from .csvio import read_numeric_csv
 from .errors import TolallocError
 
@@ -41,6 +47,7 @@ DISTRIBUTIONS = ("normal", "uniform", "triangular", "truncnormal")
 PROFILES = ("constant", "polynomial", "periodic", "table")
 DEFAULTS = {"distribution": "normal", "coverage": 3.0}
 _KEYS = ("band", "value", "distribution", "coverage", "shift", "shift_fraction")
+_ALLOCATION_KEYS = ("lock", "min", "max", "cost")
 _PROFILE_KEYS = {"polynomial": ("degree",), "periodic": ("period_mm",), "table": ("table",)}
 
 
@@ -69,6 +76,12 @@ class Tolerance:
         Periodic profiles: the period along the travel.
     table : ndarray, shape (k, 2)
         Table profiles: ``position_mm, value`` rows, increasing positions.
+    locked : bool
+        Allocation keeps this band as it is.
+    min_band, max_band : float or None
+        Allocation bounds on the half-width, drawing units.
+    cost : CostModel or None
+        This source's own cost model (None: the study's default for its kind).
     """
 
     name: str
@@ -82,6 +95,10 @@ class Tolerance:
     degree: int = 0
     period_mm: float = 0.0
     table: np.ndarray | None = field(default=None, repr=False, compare=False)
+    locked: bool = False
+    min_band: float | None = None
+    max_band: float | None = None
+    cost: CostModel | None = None
 
     @property
     def random(self) -> bool:
@@ -117,15 +134,44 @@ def _band(r: Reader, value, loc):
 
 def parse_tolerance(r: Reader, name: str, entry, defaults: dict, rail=None) -> Tolerance:
     """One ``[tolerances]`` entry; ``rail`` is the rail joint if ``name`` is its source."""
-    loc = f"[tolerances] {name}"
     if not isinstance(entry, dict):
         entry = {"band": entry}
+    alloc = {k: entry[k] for k in _ALLOCATION_KEYS if k in entry}
+    tol = _parse_band(r, name, {k: v for k, v in entry.items() if k not in alloc}, defaults, rail)
+    if not alloc:
+        return tol
+    if not tol.random:
+        r.fail(f"[tolerances] {name}", f"{sorted(alloc)[0]!r} needs a band to allocate")
+    return replace(tol, **_parse_allocation(r, name, alloc, defaults["costs"]))
+
+
+def _parse_allocation(r: Reader, name, alloc, costs) -> dict:
+    loc = f"[tolerances] {name}"
+    lock = alloc.get("lock", False)
+    if not isinstance(lock, bool):
+        r.fail(f"{loc}.lock", f"expected true or false, got {lock!r}")
+    lo = r.number(alloc, "min", loc, None, "positive") if "min" in alloc else None
+    hi = r.number(alloc, "max", loc, None, "positive") if "max" in alloc else None
+    if lo is not None and hi is not None and not lo < hi:
+        r.fail(f"{loc}.min", f"expected min < max, got {lo} and {hi}")
+    cost = None
+    if "cost" in alloc:
+        cost = parse_cost(r, alloc["cost"], f"{loc}.cost", costs[_kind(name)])
+    return {"locked": lock, "min_band": lo, "max_band": hi, "cost": cost}
+
+
+def _kind(name: str) -> str:
+    return "linear" if name.startswith("delta") else "angular"
+
+
+def _parse_band(r: Reader, name: str, entry: dict, defaults: dict, rail) -> Tolerance:
+    loc = f"[tolerances] {name}"
     if entry.get("profile", "constant") != "constant":
         return _parse_profile(r, name, entry, defaults, rail)
-    r.keys(entry, _KEYS + ("profile",), loc)
+    r.keys(entry, _KEYS + ("profile",) + _ALLOCATION_KEYS, loc)
     if "value" in entry:
         if len(entry) > 1:
-            r.fail(loc, "a fixed 'value' takes no band, distribution or shift")
+            r.fail(loc, "a fixed 'value' takes no band, distribution, shift or allocation keys")
         v = r.number(entry, "value", loc)
         return Tolerance(name, v, v, value=v)
     if "band" not in entry:
@@ -154,7 +200,7 @@ def _parse_profile(r: Reader, name, entry, defaults, rail) -> Tolerance:
             f"{loc}.profile", "only the guide rail's sources (the prismatic joint) take a profile"
         )
     extra = ("distribution", "coverage") if kind == "table" else ()
-    r.keys(entry, ("profile", "band") + _PROFILE_KEYS[kind] + extra, loc)
+    r.keys(entry, ("profile", "band") + _PROFILE_KEYS[kind] + extra + _ALLOCATION_KEYS, loc)
     if kind == "table":
         table = _read_table(r, entry, loc, rail)
         if "band" not in entry:
@@ -221,6 +267,7 @@ def parse_tolerances(r: Reader, doc: dict, sources, rail=None) -> dict[str, Tole
         "coverage": r.number(
             defaults_table, "coverage", "[defaults]", DEFAULTS["coverage"], "positive"
         ),
+        "costs": parse_cost_defaults(r, doc),
     }
     table = r.table(doc, "tolerances", "[tolerances]")
     known = set(sources)
@@ -234,6 +281,13 @@ def parse_tolerances(r: Reader, doc: dict, sources, rail=None) -> dict[str, Tole
         on_rail = rail is not None and name in rail.sources
         out[name] = parse_tolerance(r, name, entry, defaults, rail if on_rail else None)
     return out
+
+
+def parse_cost_defaults(r: Reader, doc: dict) -> dict[str, CostModel]:
+    """``[costs.linear]`` and ``[costs.angular]``: each kind's default cost model."""
+    table = r.table(doc, "costs", "[costs]", {})
+    r.keys(table, ("linear", "angular"), "[costs]")
+    return {k: parse_cost(r, table.get(k, {}), f"[costs.{k}]") for k in ("linear", "angular")}
 
 
 def _sample(sources) -> str:

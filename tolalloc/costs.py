@@ -1,0 +1,68 @@
+"""Cost-tolerance models: what a band of half-width T (drawing units) costs.
+
+- ``reciprocal``:  A + B / T
+- ``spotts``:      A + B / T**2
+- ``sutherland``:  A + B * T**-k
+- ``exponential``: A + B * exp(-m T)
+
+each times a ``weight``. All are convex and decreasing for T > 0, so a sum of
+them is a valid objective for cvxpy (DCP).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from ._reader import Reader
+
+MODELS = ("reciprocal", "spotts", "sutherland", "exponential")
+DEFAULT = {"model": "reciprocal", "A": 0.0, "B": 1.0, "k": 1.0, "m": 0.1, "weight": 1.0}
+
+
+@dataclass(frozen=True)
+class CostModel:
+    model: str = DEFAULT["model"]
+    A: float = DEFAULT["A"]
+    B: float = DEFAULT["B"]
+    k: float = DEFAULT["k"]
+    m: float = DEFAULT["m"]
+    weight: float = DEFAULT["weight"]
+
+    @property
+    def exponent(self) -> float:
+        return {"reciprocal": 1.0, "spotts": 2.0}.get(self.model, self.k)
+
+    def value(self, T):
+        """Cost of half-width(s) ``T`` (numpy)."""
+        T = np.asarray(T, dtype=float)
+        if self.model == "exponential":
+            return self.weight * (self.A + self.B * np.exp(-self.m * T))
+        return self.weight * (self.A + self.B * T ** (-self.exponent))
+
+    def expression(self, T):
+        """The same as a cvxpy expression of a positive variable ``T``."""
+        if self.model == "exponential":
+            return self.weight * (self.A + self.B * cp.exp(-self.m * T))
+        if self.exponent == 1.0:
+            return self.weight * (self.A + self.B * cp.inv_pos(T))
+        return self.weight * (self.A + self.B * cp.power(T, -self.exponent))
+
+
+def parse_cost(r: Reader, table, where: str, base: CostModel | None = None) -> CostModel:
+    """A cost table; keys not given fall back to ``base`` (or the defaults)."""
+    if not isinstance(table, dict):
+        r.fail(where, f'expected a table like {{ model = "reciprocal", B = 1 }}, got {table!r}')
+    r.keys(table, DEFAULT, where)
+    base = base or CostModel()
+    model = r.string(table, "model", where, base.model, MODELS)
+    return CostModel(
+        model=model,
+        A=r.number(table, "A", where, base.A, "nonnegative"),
+        B=r.number(table, "B", where, base.B, "positive"),
+        k=r.number(table, "k", where, base.k, "positive"),
+        m=r.number(table, "m", where, base.m, "positive"),
+        weight=r.number(table, "weight", where, base.weight, "positive"),
+    )
