@@ -10,6 +10,7 @@ figures::
     tolalloc.simulate(study, 100_000).plot()   # Monte Carlo yield and distortion field
 """
 
+from .allocation import allocate, sweep
 from .errors import TolallocError
 from .evaluate import evaluate
 from .montecarlo import simulate
@@ -19,6 +20,8 @@ from .study import Study, load_study
 from .version import __version__
 
 __all__ = [
+    "allocate",
+    "sweep",
     "Study",
     "TolallocError",
     "evaluate",

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import time
+import warnings
 from dataclasses import dataclass, field, replace
 
 import cvxpy as cp
@@ -29,6 +30,11 @@ from .sensitivity import jacobian_px
 from .study import SERIES, Budget
 
 SOLVER = cp.CLARABEL
+#: Clarabel's default duality gap (1e-8) leaves ~1e-5 relative in the bands;
+#: allocations are compared with closed forms to 1e-4, so ask for more. Warm
+#: starts from the previous budget's solution stall Clarabel on some budgets
+#: ("inaccurate"); DPP's reuse of the compiled problem does not need them.
+SOLVER_OPTIONS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "warm_start": False}
 BISECTION = {"max_halvings": 8, "rtol": 0.02, "max_steps": 8}
 
 
@@ -98,6 +104,10 @@ class Stackup:
             np.array([half[s] for s in free]),
         )
 
+    def slack(self, T, budget_px):
+        """How far each row's stack exceeds its budget (px; <= 0 where it fits)."""
+        return self.stack(T) - np.asarray(budget_px)[self.direction]
+
     def stack(self, T):
         """The stack of every row (px) for free half-widths ``T``."""
         if self.method == "rss":
@@ -124,51 +134,58 @@ def _bounds(study, free):
 
 
 class Surrogate:
-    """The convex surrogate problem, compiled once, re-solved per budget."""
+    """The convex surrogate problem, compiled once, re-solved per budget.
+
+    The variables are the bands relative to their current values (``T = T0 x``),
+    so that every variable, and every cone's auxiliary variable, is near 1:
+    in raw drawing units Clarabel stalls ("inaccurate") on some budgets.
+    """
 
     def __init__(self, stackup: Stackup):
         self.s = s = stackup
-        study = s.study
+        study, T0 = s.study, s.current
         self.budget = cp.Parameter(2, nonneg=True, name="budget_px")
-        self.T = cp.Variable(len(s.free), name="half_width")
+        self.x = cp.Variable(len(s.free), name="band_over_current")
         E = np.eye(2)[s.direction]  # (R, 2): picks each row's budget
         rhs = E @ self.budget - s.mean
+        G = s.G * T0
         if s.method == "rss":
-            cols = [s.G @ cp.diag(self.T), s.spread[:, None]]
-            lhs = cp.norm(cp.hstack(cols), 2, axis=1)
+            lhs = cp.norm(cp.hstack([G @ cp.diag(self.x), s.spread[:, None]]), 2, axis=1)
         else:
-            lhs = s.G @ self.T + s.spread
-        self.constraints = [lhs <= rhs, self.T >= s.lower, self.T <= s.upper]
-        cost = sum(study.cost_of(n).expression(self.T[i]) for i, n in enumerate(s.free))
+            lhs = G @ self.x + s.spread
+        self.constraints = [lhs <= rhs, self.x >= s.lower / T0, self.x <= s.upper / T0]
+        cost = sum(study.cost_of(n).expression(self.x[i], T0[i]) for i, n in enumerate(s.free))
         self.problem = cp.Problem(cp.Minimize(cost), self.constraints)
 
     def solve(self, budget_px):
         """Optimal free half-widths for a budget ``(x_px, y_px)``; raises if infeasible."""
-        self.budget.value = np.asarray(budget_px, dtype=float)
-        try:
-            self.problem.solve(solver=SOLVER)
-        except cp.SolverError as exc:
-            raise TolallocError(f"the solver failed: {exc}") from None
-        status = self.problem.status
-        if status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        budget_px = np.asarray(budget_px, dtype=float)
+        if np.any(self.s.slack(self.s.lower, budget_px) > 0):
             raise InfeasibleBudget(explain_infeasible(self.s, budget_px))
-        if status != cp.OPTIMAL:
-            raise TolallocError(f"the solver returned {status!r}; no allocation is reported")
-        return np.clip(self.T.value, self.s.lower, self.s.upper)
+        self.budget.value = budget_px
+        status = None
+        for options in (SOLVER_OPTIONS, {"warm_start": False}):  # tight, then Clarabel's defaults
+            try:
+                with warnings.catch_warnings():  # an inaccurate status is handled below
+                    warnings.filterwarnings("ignore", "Solution may be inaccurate")
+                    self.problem.solve(solver=SOLVER, **options)
+                status = self.problem.status
+            except cp.SolverError:
+                status = "solver error"
+            if status == cp.OPTIMAL:
+                return np.clip(self.x.value * self.s.current, self.s.lower, self.s.upper)
+        raise TolallocError(f"the solver returned {status!r}; no allocation is reported")
 
 
 def explain_infeasible(s: Stackup, budget_px, shown=3) -> str:
-    """Elastic slack: which rows cannot be met, and what uses up their budget."""
-    T = cp.Variable(len(s.free))
-    slack = cp.Variable(len(s.direction), nonneg=True)
-    rhs = np.asarray(budget_px)[s.direction] - s.mean + slack
-    if s.method == "rss":
-        lhs = cp.norm(cp.hstack([s.G @ cp.diag(T), s.spread[:, None]]), 2, axis=1)
-    else:
-        lhs = s.G @ T + s.spread
-    cp.Problem(cp.Minimize(cp.sum(slack)), [lhs <= rhs, T >= s.lower, T <= s.upper]).solve(SOLVER)
-    worst = np.argsort(-slack.value)[:shown]
-    worst = [r for r in worst if slack.value[r] > 1e-9 * max(budget_px)] or worst[:1]
+    """Which rows cannot be met, and what uses up their budget.
+
+    This is the elastic-slack problem (minimise the total slack added to the
+    budgets, bands within bounds) solved in closed form: every stack grows with
+    every band, so the least slack is at the tightest bounds.
+    """
+    slack = s.slack(s.lower, budget_px)
+    worst = [r for r in np.argsort(-slack)[:shown] if slack[r] > 0]
     P = s.study.field_mm
     lines = [
         f"no allocation within the bounds meets the budget ({budget_px[0]:g} px in x, "
@@ -176,10 +193,10 @@ def explain_infeasible(s: Stackup, budget_px, shown=3) -> str:
     ]
     for r in worst:
         d, p = "xy"[s.direction[r]], P[s.point[r]]
-        need = budget_px[s.direction[r]] + slack.value[r]
+        need = budget_px[s.direction[r]] + slack[r]
         lines.append(
             f"  {d} at ({p[0]:g}, {p[1]:g}) mm needs {need:.3g} px; "
-            + ", ".join(_users(s, r, T.value))
+            + ", ".join(_users(s, r, s.lower))
         )
     return "\n".join(lines)
 

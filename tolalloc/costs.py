@@ -42,13 +42,18 @@ class CostModel:
             return self.weight * (self.A + self.B * np.exp(-self.m * T))
         return self.weight * (self.A + self.B * T ** (-self.exponent))
 
-    def expression(self, T):
-        """The same as a cvxpy expression of a positive variable ``T``."""
+    def expression(self, x, unit=1.0):
+        """The cost of ``T = unit * x`` as a cvxpy expression of a positive variable ``x``.
+
+        Writing it in ``x`` keeps the solver's auxiliary variables near 1 when
+        ``unit`` is the band's current size.
+        """
         if self.model == "exponential":
-            return self.weight * (self.A + self.B * cp.exp(-self.m * T))
+            return self.weight * (self.A + self.B * cp.exp(-self.m * unit * x))
+        scale = self.B * unit ** (-self.exponent)
         if self.exponent == 1.0:
-            return self.weight * (self.A + self.B * cp.inv_pos(T))
-        return self.weight * (self.A + self.B * cp.power(T, -self.exponent))
+            return self.weight * (self.A + scale * cp.inv_pos(x))
+        return self.weight * (self.A + scale * cp.power(x, -self.exponent))
 
 
 def parse_cost(r: Reader, table, where: str, base: CostModel | None = None) -> CostModel:
