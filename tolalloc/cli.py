@@ -447,5 +447,74 @@ def diff(
     )
 
 
+@app.command()
+@user_errors
+def review(
+    study: StudyArg,
+    output: Annotated[
+        Path | None,
+        typer.Option("-o", "--output", help="Report file (default reports/<study name>.html)."),
+    ] = None,
+    samples: Annotated[int | None, typer.Option("--samples", help="Monte Carlo machines.")] = None,
+    sobol_samples: Annotated[int | None, typer.Option("--sobol-samples", help="SALib's N.")] = None,
+    seed: SeedOpt = 0,
+    as_json: JsonOpt = False,
+):
+    """The design review: every analysis of the study in one self-contained HTML report."""
+    import time
+
+    from .files import write_atomic
+    from .review import STEPS, run_review
+    from .sobol import check_power_of_two
+
+    if samples is not None and samples <= 0:
+        raise TolallocError(
+            f"expected a positive number of samples, got {samples}", key="--samples"
+        )
+    if sobol_samples is not None:
+        check_power_of_two(sobol_samples)
+    t0 = time.perf_counter()
+    s = load_study(study)
+    path = output if output is not None else Path("reports") / f"{s.name}.html"
+    with _steps(len(STEPS)) as step:
+        result = run_review(s, samples, sobol_samples, seed, step)
+        step("report")
+        html = result.to_html()
+    write_atomic(path, html, overwrite=True)
+    summary = result.to_dict() | {"report": str(path), "wall_s": time.perf_counter() - t0}
+    if as_json:
+        emit_json(summary)
+        return
+    lo, hi = result.simulation.yield_ci
+    out.print(
+        f"[bold]{s.name}[/]: {result.verdict.upper()} the budget; yield "
+        f"{100 * result.simulation.yield_:.2f} % ({100 * lo:.2f} to {100 * hi:.2f} %); "
+        f"top sources {', '.join(result.top_sources())}",
+        highlight=False,
+    )
+    out.print(f"wrote {path} ({summary['wall_s']:.1f} s)", highlight=False)
+
+
+class _steps:
+    """A one-line status on stderr naming the running step (terminals only)."""
+
+    def __init__(self, total):
+        self.status = None
+
+    def __enter__(self):
+        if sys.stderr.isatty():
+            self.status = err.status("reviewing")
+            self.status.__enter__()
+        return self
+
+    def __call__(self, name):
+        if self.status is not None:
+            self.status.update(f"reviewing: {name}")
+
+    def __exit__(self, *exc):
+        if self.status is not None:
+            self.status.__exit__(*exc)
+
+
 def main():
     app()

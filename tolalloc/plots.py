@@ -79,3 +79,52 @@ def plot_sobol(result, top=12) -> Figure:
         ax.set_xlabel("share of variance")
     axes[0].legend(loc="lower right", frameon=False)
     return fig
+
+
+def plot_shares(table) -> Figure:
+    """The paper's Fig. 5: each source's max |sensitivity| as a share of its group."""
+    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    axes = fig.subplots(1, 2)
+    for ax, d in zip(axes, "xy", strict=True):
+        part = table[(table.direction == d) & (table.share_pct > 0)]
+        part = part.sort_values(["kind", "share_pct"], ascending=[False, False])
+        colours = ["C0" if k == "linear" else "C3" for k in part.kind]
+        ax.bar(np.arange(len(part)), part.share_pct, color=colours)
+        ax.set_xticks(np.arange(len(part)), part.name, rotation=70, fontsize=8)
+        ax.set_ylabel("share of group max |sensitivity| [%]")
+        ax.set_title(f"image {d}: linear (blue) and angular (red) sources")
+    return fig
+
+
+def plot_sweep(df, budget_px=None, chosen=None) -> Figure:
+    """Cost against budget from the surrogate (a Pareto curve)."""
+    fig = Figure(figsize=(6, 3.8), layout="constrained")
+    ax = fig.subplots()
+    ok = df[df.status == "optimal"]
+    ax.plot(ok.budget_px, ok.cost, "o-", label="least cost (surrogate)")
+    if budget_px is not None:
+        ax.axvline(budget_px, color="crimson", lw=1.5, label=f"budget {budget_px:g} px")
+    if chosen is not None:
+        ax.plot([chosen[0]], [chosen[1]], "k*", ms=12, label="proposed (verified, rounded)")
+    ax.set_xlabel("pixel budget, x and y [px]")
+    ax.set_ylabel("relative cost")
+    ax.set_yscale("log")
+    ax.legend(frameon=False)
+    return fig
+
+
+def plot_bands(df) -> Figure:
+    """Proposed over current band per source (log scale): what tightens, what loosens."""
+    fig = Figure(figsize=(11, 3.6), layout="constrained")
+    ax = fig.subplots()
+    ratio = df.proposed_band / df.current_band
+    colours = [
+        "0.6" if lk else ("C3" if r < 1 else "C2") for lk, r in zip(df.locked, ratio, strict=True)
+    ]
+    ax.bar(np.arange(len(df)), ratio, color=colours)
+    ax.axhline(1.0, color="k", lw=0.8)
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(len(df)), df.name, rotation=70, fontsize=8)
+    ax.set_ylabel("proposed / current band")
+    ax.set_title("red: tighten, green: may loosen, grey: locked")
+    return fig
