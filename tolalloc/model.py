@@ -119,6 +119,28 @@ class ErrorModel:
         v = rail_frame(q)
         return q, camera(v, 1), camera(v, 2)
 
+    def _kernel(self, errors, points, x_ideal, y_ideal):
+        from . import kernels
+
+        chain = self.chain
+        offsets = np.array([j.offset_mm for j in chain.joints] + [(0.0, 0.0, 0.0)], dtype=float)
+        rail = [j.prismatic for j in chain.joints].index(True)
+        P = np.atleast_2d(np.asarray(points, dtype=float))
+        return kernels.image_error(
+            np.ascontiguousarray(np.atleast_2d(errors), dtype=float),
+            offsets,
+            len(chain.object),
+            rail,
+            np.ascontiguousarray(P[:, 0]),
+            np.ascontiguousarray(P[:, 1]),
+            self.camera.focal_length_mm,
+            self.camera.k1,
+            x_ideal,
+            y_ideal,
+            float(self._d_nominal[0]),
+            float(self._x_origin),
+        )
+
     @property
     def _rail_columns(self):
         return [self.sources.index(s) for s in self.chain.rail_joint.sources]
@@ -132,9 +154,12 @@ class ErrorModel:
     def image_error(self, errors, points, rail=None):
         """Exact image error ``(err_x_mm, err_y_mm)``, each (n, m); paper eq. (12).
 
-        See :meth:`camera_points` for the arguments.
+        See :meth:`camera_points` for the arguments. Errors constant along the
+        rail take the fused kernel of :mod:`tolalloc.kernels`.
         """
         x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
+        if rail is None:
+            return self._kernel(errors, points, x_ideal[0], y_ideal[0])
         x_img, y_img = self.image(errors, points, rail)
         return x_img - x_ideal, y_img - y_ideal
 

@@ -1,0 +1,168 @@
+"""The exact model's hot path as one fused numba kernel.
+
+For every machine: compose the chain's transforms (the same convention as
+:mod:`tolalloc.transforms` and :meth:`tolalloc.chain.Chain.object2camera_affine`),
+then for every field point solve the view-plane crossing in closed form and
+project. Parallel over machines; each machine's numbers are computed the same
+way whatever the batch, so results never depend on chunking or threads.
+
+numba earns its place here: the numpy version of the same closed form makes a
+dozen passes over (n, m) temporaries and runs several times slower than this
+kernel (``python -m tolalloc.bench`` measures both against a matrix product).
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+
+@nb.njit(cache=True, inline="always")
+def _joint(e, o, out):
+    """``out = Trans(o + delta) @ Rz @ Ry @ Rx`` for a joint's errors ``e`` (6,)."""
+    c0, s0, c1, s1, c2, s2 = (
+        np.cos(e[3]),
+        np.sin(e[3]),
+        np.cos(e[4]),
+        np.sin(e[4]),
+        np.cos(e[5]),
+        np.sin(e[5]),
+    )
+    c, s = (c0, c1, c2), (s0, s1, s2)
+    out[0, 0] = c[1] * c[2]
+    out[0, 1] = s[0] * s[1] * c[2] - c[0] * s[2]
+    out[0, 2] = c[0] * s[1] * c[2] + s[0] * s[2]
+    out[1, 0] = c[1] * s[2]
+    out[1, 1] = s[0] * s[1] * s[2] + c[0] * c[2]
+    out[1, 2] = c[0] * s[1] * s[2] - s[0] * c[2]
+    out[2, 0] = -s[1]
+    out[2, 1] = s[0] * c[1]
+    out[2, 2] = c[0] * c[1]
+    for r in range(3):
+        out[r, 3] = o[r] + e[r]
+
+
+@nb.njit(cache=True, inline="always")
+def _compose(A, B, tmp):
+    """``A = A @ B`` for affine 3x4 blocks (last rows implied)."""
+    for r in range(3):
+        for k in range(4):
+            tmp[r, k] = A[r, 0] * B[0, k] + A[r, 1] * B[1, k] + A[r, 2] * B[2, k]
+        tmp[r, 3] += A[r, 3]
+    A[:, :] = tmp
+
+
+@nb.njit(cache=True, inline="always")
+def _invert(A, out):
+    for r in range(3):
+        for k in range(3):
+            out[r, k] = A[k, r]
+        out[r, 3] = -(A[0, r] * A[0, 3] + A[1, r] * A[1, 3] + A[2, r] * A[2, 3])
+
+
+@nb.njit(cache=True, inline="always")
+def _identity(A):
+    A[:, :] = 0.0
+    for r in range(3):
+        A[r, r] = 1.0
+
+
+@nb.njit(cache=True)
+def _branch(e, offsets, start, stop, rail, pre, post, E, tmp):
+    """``pre`` and ``post`` of a branch around the rail translation (see chain.py).
+
+    No allocation here: this runs once per machine and branch.
+    """
+    _identity(pre)
+    _identity(post)
+    after = False
+    for j in range(start, stop):
+        if j == rail:
+            for r in range(3):
+                pre[r, 3] += (
+                    pre[r, 0] * offsets[j, 0]
+                    + pre[r, 1] * offsets[j, 1]
+                    + pre[r, 2] * offsets[j, 2]
+                )
+            _joint(e[6 * j : 6 * j + 6], offsets[-1], post)  # the last row of offsets is zero
+            after = True
+        else:
+            _joint(e[6 * j : 6 * j + 6], offsets[j], E)
+            _compose(post if after else pre, E, tmp)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _points(M, d0, d1, d2, px, py, f, k1, x_ideal, y_ideal, d_nominal, x_origin, out_x, out_y):
+    """The crossing and projection of every point for one machine (1-D rows).
+
+    A separate function on 1-D rows: inside the parallel loop's body the same
+    code runs about 8x slower (it is not vectorised there).
+    """
+    inv_d0 = 1.0 / d0
+    m00, m01, m03 = M[0, 0], M[0, 1], M[0, 3]
+    m10, m11, m13 = M[1, 0], M[1, 1], M[1, 3]
+    m20, m21, m23 = M[2, 0], M[2, 1], M[2, 3] + f
+    for j in range(px.shape[0]):
+        q = -(m00 * px[j] + m01 * py[j] + m03) * inv_d0
+        u = (m10 * px[j] + m11 * py[j] + m13 + q * d1) / (m20 * px[j] + m21 * py[j] + m23 + q * d2)
+        out_x[j] = -q * d_nominal - x_origin - x_ideal[j]
+        out_y[j] = f * u * (1.0 + k1 * u * u) - y_ideal[j]
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def image_error(
+    errors, offsets, n_object, rail, px, py, f, k1, x_ideal, y_ideal, d_nominal, x_origin
+):
+    """Exact image error (mm) of n machines at m points.
+
+    Parameters
+    ----------
+    errors : (n, 6 J)
+        Error vectors, mm and rad, joint by joint.
+    offsets : (J + 1, 3)
+        Joint offsets, mm, and a last row of zeros.
+    px, py : (m,)
+        Object points, mm.
+
+    Returns ``err_x`` (object mm) and ``err_y`` (image-plane mm), each (n, m).
+    """
+    n, m, J = errors.shape[0], px.shape[0], offsets.shape[0] - 1
+    out_x = np.empty((n, m))
+    out_y = np.empty((n, m))
+    scratch = np.empty((n, 8, 3, 4))
+    for i in nb.prange(n):
+        w = scratch[i]
+        op, oq, cp_, cq, E, tmp, L, M = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
+        _branch(errors[i], offsets, 0, n_object, rail, op, oq, E, tmp)
+        _branch(errors[i], offsets, n_object, J, rail, cp_, cq, E, tmp)
+        if rail < n_object:  # object rides: p = inv(cam) @ pre @ (q x + post @ p)
+            _invert(cp_, L)
+            _compose(L, op, tmp)
+            M[:, :] = L
+            _compose(M, oq, tmp)
+            sign = 1.0
+        else:  # camera rides: p = inv(post) @ (inv(pre) @ obj @ p - q x)
+            _invert(cq, L)
+            _invert(cp_, M)
+            _compose(M, op, tmp)
+            E[:, :] = L
+            _compose(E, M, tmp)
+            M[:, :] = E
+            sign = -1.0
+        _points(
+            M,
+            sign * L[0, 0],
+            sign * L[1, 0],
+            sign * L[2, 0],
+            px,
+            py,
+            f,
+            k1,
+            x_ideal,
+            y_ideal,
+            d_nominal,
+            x_origin,
+            out_x[i],
+            out_y[i],
+        )
+    return out_x, out_y
