@@ -9,6 +9,7 @@ import reference
 from scipy import stats
 
 import tolalloc
+from tolalloc.backends import LocalBackend
 from tolalloc.montecarlo import BLOCK_SIZE, run_blocks, simulate
 from tolalloc.sampling import InputSpace
 
@@ -150,9 +151,10 @@ def test_polynomial_and_periodic_profiles_stay_in_band(paper):
 
 def test_same_seed_same_bits_whatever_the_scheduling(paper):
     sizes = [BLOCK_SIZE] * 5 + [123]
-    one = run_blocks(paper, 9, 0, sizes, workers=1)
-    two = run_blocks(paper, 9, 0, sizes, workers=2)
-    split = run_blocks(paper, 9, 3, sizes[3:], total=run_blocks(paper, 9, 0, sizes[:3], workers=2))
+    one = run_blocks(paper, 9, 0, sizes, backend=LocalBackend(1))
+    two = run_blocks(paper, 9, 0, sizes, backend=LocalBackend(2))
+    head = run_blocks(paper, 9, 0, sizes[:3], backend=LocalBackend(2))
+    split = run_blocks(paper, 9, 3, sizes[3:], total=head)
     for other in (two, split):
         assert other.n == one.n and other.within == one.within
         np.testing.assert_array_equal(other.hist, one.hist)

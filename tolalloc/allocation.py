@@ -356,8 +356,12 @@ def allocate(
     samples=None,
     seed=0,
     show_progress=False,
+    backend=None,
 ) -> AllocationResult:
-    """Cheapest bands meeting the budget, verified by Monte Carlo (see the module)."""
+    """Cheapest bands meeting the budget, verified by Monte Carlo (see the module).
+
+    ``backend`` runs the verification Monte Carlo (default: this machine's cores).
+    """
     settings = study.allocation
     method = method or settings.method
     budget = (budget_x or study.budget.x_px, budget_y or study.budget.y_px)
@@ -379,7 +383,7 @@ def allocate(
         attempt.solve_s += time.perf_counter() - t0
         bands = dict(zip(stack.free, T, strict=True)) | locked
         trial = base.with_bands(bands)
-        sim = simulate(trial, samples, seed, show_progress)
+        sim = simulate(trial, samples, seed, show_progress, backend=backend)
         ok = sim.yield_ci[0] >= target
         attempts.append(
             Attempt(

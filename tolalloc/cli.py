@@ -119,6 +119,30 @@ def parse_samples(text: str):
     return int(value)
 
 
+BackendOpt = Annotated[
+    str, typer.Option("--backend", help="local (this machine's cores) or dask (dask.distributed).")
+]
+SchedulerOpt = Annotated[
+    str | None,
+    typer.Option("--scheduler", help="Dask scheduler address; default: a LocalCluster here."),
+]
+
+
+class _Backend:
+    """The requested backend, closed on the way out."""
+
+    def __init__(self, name, scheduler):
+        from .backends import get_backend
+
+        self.backend = get_backend(name, scheduler)
+
+    def __enter__(self):
+        return self.backend
+
+    def __exit__(self, *exc):
+        self.backend.close()
+
+
 SamplesOpt = Annotated[
     str, typer.Option("--samples", help="Machines to draw, or 'auto' to run until converged.")
 ]
@@ -128,14 +152,20 @@ SeedOpt = Annotated[int, typer.Option("--seed", help="Random seed: same seed, sa
 @app.command()
 @user_errors
 def simulate(
-    study: StudyArg, samples: SamplesOpt = "10000", seed: SeedOpt = 0, as_json: JsonOpt = False
+    study: StudyArg,
+    samples: SamplesOpt = "10000",
+    seed: SeedOpt = 0,
+    backend: BackendOpt = "local",
+    scheduler: SchedulerOpt = None,
+    as_json: JsonOpt = False,
 ):
     """Monte Carlo: draw machines within their bands, report yield against the budget."""
     from .montecarlo import simulate as run
 
     n = parse_samples(samples)
     s = load_study(study)
-    result = run(s, n, seed, show_progress=True)
+    with _Backend(backend, scheduler) as where:
+        result = run(s, n, seed, show_progress=True, backend=where)
     if as_json:
         emit_json(result.to_dict())
         return
@@ -187,6 +217,8 @@ def sobol(
         str | None,
         typer.Option("--point", help="X_MM,Y_MM: rank the signed errors at one field point."),
     ] = None,
+    backend: BackendOpt = "local",
+    scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
 ):
     """Sobol indices (SALib): which error sources drive the image error over their bands."""
@@ -195,7 +227,8 @@ def sobol(
 
     check_power_of_two(samples)
     s = load_study(study)
-    result = run(s, samples, seed, groups, second_order, parse_point(point))
+    with _Backend(backend, scheduler) as where:
+        result = run(s, samples, seed, groups, second_order, parse_point(point), backend=where)
     if as_json:
         emit_json(result.to_dict())
         return
@@ -321,6 +354,8 @@ def allocate(
         int | None, typer.Option("--samples", help="Machines per verification.")
     ] = None,
     seed: SeedOpt = 0,
+    backend: BackendOpt = "local",
+    scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
 ):
     """Cheapest tolerances that meet the pixel budget, verified by Monte Carlo."""
@@ -339,9 +374,10 @@ def allocate(
         else:
             _print_sweep(df)
         return
-    result = al.allocate(
-        s, budget_x, budget_y, yield_target, method, samples, seed, show_progress=True
-    )
+    with _Backend(backend, scheduler) as where:
+        result = al.allocate(
+            s, budget_x, budget_y, yield_target, method, samples, seed, True, backend=where
+        )
     if out_file is not None:
         from .revisions import write_revision
 

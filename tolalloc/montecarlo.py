@@ -9,16 +9,15 @@ so the numbers never depend on how blocks are scheduled or grouped.
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 
+from .backends import LocalBackend
 from .errors import TolallocError
 from .progress import progress
-from .sampling import InputSpace
-from .streaming import Moments, histogram
+from .sampling import InputSpace, space_for
+from .streaming import HIST_BINS, Moments, histogram
 
 BLOCK_SIZE = 2048
 AUTO = {
@@ -46,8 +45,9 @@ class BlockStats:
     ----------
     n, within : int
         Machines, and machines within budget in both directions.
-    hist : ndarray, shape (2, HIST_BINS)
-        Counts of each machine's worst |error| over the field, x and y pixels.
+    hist : ndarray, shape (2, HIST_BINS), or a sparse pair per direction
+        Counts of each machine's worst |error| over the field, x and y pixels;
+        a single block carries only its nonzero bins, ``(indices, counts)``.
     max : ndarray, shape (2,)
     moments : Moments
         Per field point and direction, values of shape (m, 2) in pixels.
@@ -59,11 +59,19 @@ class BlockStats:
     max: np.ndarray
     moments: Moments
 
+    def dense_hist(self) -> np.ndarray:
+        if isinstance(self.hist, np.ndarray):
+            return self.hist
+        dense = np.zeros((2, HIST_BINS), dtype=np.int64)
+        for d, (idx, counts) in enumerate(self.hist):
+            dense[d, idx] = counts
+        return dense
+
     def merge(self, other: BlockStats) -> BlockStats:
         return BlockStats(
             self.n + other.n,
             self.within + other.within,
-            self.hist + other.hist,
+            self.dense_hist() + other.dense_hist(),
             np.maximum(self.max, other.max),
             self.moments.merge(other.moments),
         )
@@ -85,55 +93,52 @@ def simulate_block(study, space: InputSpace, seed: int, index: int, size: int) -
     return BlockStats(
         size,
         int(within.sum()),
-        np.stack([histogram(worst[0]), histogram(worst[1])]),
+        tuple(_sparse(histogram(w)) for w in worst),
         worst.max(axis=1),
         Moments.of(np.moveaxis(err, 0, -1)),
     )
 
 
-def default_workers() -> int:
-    return os.cpu_count() or 1
+def _sparse(counts):
+    idx = np.flatnonzero(counts)
+    return idx, counts[idx]
 
 
-def run_blocks(study, seed, first: int, sizes, show=False, space=None, total=None, workers=None):
+def block_task(study, seed, index, size) -> BlockStats:
+    """One block, as a backend runs it (the input space is built once per process)."""
+    return simulate_block(study, space_for(study), seed, index, size)
+
+
+def run_blocks(study, seed, first: int, sizes, show=False, total=None, backend=None) -> BlockStats:
     """Blocks ``first, first + 1, ...`` of the given sizes, folded in block order.
 
     Parameters
     ----------
     total : BlockStats, optional
         Statistics of blocks ``0 .. first - 1`` to continue the fold from.
-    workers : int, optional
-        Threads computing blocks concurrently (numpy releases the GIL in its
-        kernels); default all cores. The fold is always in block order, so the result is the same
-        bits whatever the number of workers.
+    backend : LocalBackend or DaskBackend, optional
+        Where the blocks are computed (default: this machine's cores). Results
+        come back in block order and are folded in that order, so every backend,
+        worker count and schedule gives the same bits.
     """
-    space = InputSpace(study) if space is None else space
-    workers = default_workers() if workers is None else workers
-    jobs = [(first + k, size) for k, size in enumerate(sizes)]
-
-    def one(job):
-        return simulate_block(study, space, seed, *job)
-
-    if workers <= 1:
-        blocks = map(one, jobs)
-    else:
-        pool = ThreadPoolExecutor(workers)
-        blocks = pool.map(one, jobs)  # yields in submission order
-    try:
-        for block in progress(blocks, "simulating", show, len(jobs)):
-            total = block if total is None else total.merge(block)
-    finally:
-        if workers > 1:
-            pool.shutdown(cancel_futures=True)
+    backend = LocalBackend() if backend is None else backend
+    jobs = [(seed, first + k, size) for k, size in enumerate(sizes)]
+    for block in progress(backend.map(block_task, study, jobs), "simulating", show, len(jobs)):
+        total = block if total is None else total.merge(block)
+    if isinstance(total.hist, tuple):  # a single block
+        total = BlockStats(total.n, total.within, total.dense_hist(), total.max, total.moments)
     return total
 
 
-def simulate(study, samples=10_000, seed: int = 0, show_progress=False, workers=None):
+def simulate(study, samples=10_000, seed: int = 0, show_progress=False, workers=None, backend=None):
     """Monte Carlo run of ``samples`` machines (an int, or ``"auto"``).
 
     ``"auto"`` keeps doubling the run until the yield interval's half-width is
     below ``AUTO["yield_halfwidth"]`` and the 99.73 % quantile of the worst error
     changed by less than ``AUTO["quantile_rtol"]`` (relative) in both directions.
+
+    ``backend`` (default: a LocalBackend with ``workers`` threads) decides where
+    the blocks run; the numbers do not depend on it.
 
     Returns
     -------
@@ -141,37 +146,27 @@ def simulate(study, samples=10_000, seed: int = 0, show_progress=False, workers=
     """
     from .results import SimulationResult
 
-    if InputSpace(study).dimension == 0:
+    backend = LocalBackend(workers) if backend is None else backend
+    if space_for(study).dimension == 0:
         raise TolallocError("the study has no tolerances to vary", str(study.path), "[tolerances]")
     if samples == "auto":
-        return _simulate_auto(study, seed, show_progress, workers)
+        return _simulate_auto(study, seed, show_progress, backend)
     if isinstance(samples, bool) or not isinstance(samples, int | np.integer) or samples <= 0:
         raise TolallocError(f"expected a positive number of samples, got {samples!r}")
-    stats = run_blocks(study, seed, 0, block_sizes(int(samples)), show_progress, workers=workers)
+    stats = run_blocks(study, seed, 0, block_sizes(int(samples)), show_progress, backend=backend)
     return SimulationResult(study, seed, stats)
 
 
-def _simulate_auto(study, seed, show_progress, workers):
+def _simulate_auto(study, seed, show_progress, backend):
     from .results import SimulationResult
 
-    space = InputSpace(study)
-    stats = run_blocks(
-        study, seed, 0, block_sizes(AUTO["start"]), show_progress, space, None, workers
-    )
+    stats = run_blocks(study, seed, 0, block_sizes(AUTO["start"]), show_progress, backend=backend)
     result = SimulationResult(study, seed, stats, auto=True)
     while stats.n < AUTO["max"]:
         # Doubling keeps every block full, so the fold continues exactly as a
         # fixed-size run of the same length would.
-        stats = run_blocks(
-            study,
-            seed,
-            stats.n // BLOCK_SIZE,
-            block_sizes(stats.n),
-            show_progress,
-            space,
-            stats,
-            workers,
-        )
+        first = stats.n // BLOCK_SIZE
+        stats = run_blocks(study, seed, first, block_sizes(stats.n), show_progress, stats, backend)
         previous, result = result, SimulationResult(study, seed, stats, auto=True)
         lo, hi = result.yield_ci
         changes = [

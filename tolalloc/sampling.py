@@ -8,6 +8,7 @@ see exactly the study's bands.
 
 from __future__ import annotations
 
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -141,3 +142,14 @@ class InputSpace:
             rail.add_constant(component, values * scale)
             if tol.profile == "table":
                 rail.add_table(component, tol.table[:, 0], tol.table[:, 1] * scale)
+
+
+_SPACES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def space_for(study) -> InputSpace:
+    """The study's input space, built once per study object (and per worker process)."""
+    space = _SPACES.get(study)
+    if space is None:
+        space = _SPACES[study] = InputSpace(study)
+    return space

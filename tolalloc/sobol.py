@@ -16,10 +16,11 @@ import pandas as pd
 from SALib.analyze import sobol as salib_analyze
 from SALib.sample import sobol as salib_sample
 
+from .backends import LocalBackend
 from .errors import TolallocError
 from .jsonable import records
-from .montecarlo import BLOCK_SIZE, default_workers, pixel_errors
-from .sampling import InputSpace
+from .montecarlo import BLOCK_SIZE, pixel_errors
+from .sampling import InputSpace, space_for
 
 OUTPUTS = {
     "x": "worst |x error| over the field, px",
@@ -96,26 +97,26 @@ def _unique(items):
     return list(dict.fromkeys(items))
 
 
-def study_model(study, space: InputSpace, point=None, workers=None):
-    """Unit samples to the study's outputs, evaluated block by block in threads."""
-    from concurrent.futures import ThreadPoolExecutor
-
+def model_task(study, point_index, u):
+    """Outputs (k, n_outputs) of unit samples ``u``, as a backend runs it."""
+    err = pixel_errors(study, space_for(study).map(u))  # (2, k, m)
+    if point_index is not None:
+        return np.stack([err[0, :, point_index], err[1, :, point_index]])
     budget = np.array([study.budget.x_px, study.budget.y_px])
-    point_index = None if point is None else _nearest_point(study, point)
+    worst = np.abs(err).max(axis=2)
+    combined = (np.abs(err) / budget[:, None, None]).max(axis=(0, 2))
+    return np.vstack([worst, combined[None]])
 
-    def block(u):
-        err = pixel_errors(study, space.map(u))  # (2, k, m)
-        if point_index is not None:
-            return np.stack([err[0, :, point_index], err[1, :, point_index]])
-        worst = np.abs(err).max(axis=2)
-        combined = (np.abs(err) / budget[:, None, None]).max(axis=(0, 2))
-        return np.vstack([worst, combined[None]])
+
+def study_model(study, point=None, backend=None):
+    """Unit samples to the study's outputs, evaluated block by block on ``backend``."""
+    backend = LocalBackend() if backend is None else backend
+    point_index = None if point is None else _nearest_point(study, point)
+    keys = POINT_OUTPUTS if point_index is not None else OUTPUTS
 
     def model(u):
-        chunks = [u[i : i + BLOCK_SIZE] for i in range(0, len(u), BLOCK_SIZE)]
-        with ThreadPoolExecutor(workers or default_workers()) as pool:
-            out = np.concatenate(list(pool.map(block, chunks)), axis=1)
-        keys = POINT_OUTPUTS if point_index is not None else OUTPUTS
+        jobs = [(point_index, u[i : i + BLOCK_SIZE]) for i in range(0, len(u), BLOCK_SIZE)]
+        out = np.concatenate(list(backend.map(model_task, study, jobs)), axis=1)
         return dict(zip(keys, out, strict=True))
 
     return model
@@ -137,7 +138,14 @@ def joint_groups(study, space: InputSpace):
 
 
 def sobol(
-    study, samples=4096, seed=0, groups="source", second_order=False, point=None, workers=None
+    study,
+    samples=4096,
+    seed=0,
+    groups="source",
+    second_order=False,
+    point=None,
+    workers=None,
+    backend=None,
 ):
     """Sobol indices of the study's worst-over-field errors (or at one ``point``).
 
@@ -150,6 +158,8 @@ def sobol(
         Rank sources (a profile's coefficients together) or whole joints.
     point : (float, float), optional
         A field point (mm): rank the signed x and y errors there instead.
+    backend : LocalBackend or DaskBackend, optional
+        Where the model runs (default: ``workers`` threads here); same numbers.
 
     Returns
     -------
@@ -162,7 +172,7 @@ def sobol(
         raise TolallocError("the study has no tolerances to vary", str(study.path), "[tolerances]")
     group_names = space.groups if groups == "source" else joint_groups(study, space)
     t = time.perf_counter()
-    model = study_model(study, space, point, workers)
+    model = study_model(study, point, LocalBackend(workers) if backend is None else backend)
     indices, timing = sobol_indices(space.names, group_names, model, samples, seed, second_order)
     timing["total_s"] = time.perf_counter() - t
     return SobolResult(study, indices, samples, seed, groups, second_order, point, timing)

@@ -1,0 +1,209 @@
+"""Benchmark of the error model against its limits, measured in one run.
+
+    python -m tolalloc.bench [--quick] [--json]
+
+- ``exact_per_s``: the exact model (fused kernel), sample-points per second on
+  the paper study's 11 x 11 field, errors constant along the rail;
+- ``loop_per_s``: the straightforward implementation an engineer would write,
+  a Python loop over machines and points with 4x4 numpy products;
+- ``linear_per_s``: the first-order model as one matrix product;
+- ``exact_profiles_per_s``: the exact model with the study's rail profiles
+  (Newton crossing), as the Monte Carlo engine runs it;
+- ``simulate_1e6_peak_mb``: peak memory of a 10^6-machine ``simulate`` (child process);
+- ``sobol_n4096_s``, ``review_s``: wall times of a Sobol run (N = 2^12) and of ``review``.
+
+Exact and linear are timed alternately and the best of each is kept, so a
+drift of this machine's speed shifts both. ``--quick`` skips the three long
+runs (their keys are null) and finishes in well under 50 s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .study import load_study
+from .transforms import rotation_xyz
+
+PAPER = Path(__file__).resolve().parents[1] / "studies" / "line_scan_paper.toml"
+
+
+def plain_loop(study, errors, points):
+    """Image errors, one machine and one point at a time, with 4x4 numpy products."""
+    joints, cam = study.chain.joints, study.camera
+    n_obj = len(study.chain.object)
+
+    def matrices(e):
+        out = []
+        for k, joint in enumerate(joints):
+            E = np.eye(4)
+            E[:3, :3] = rotation_xyz(e[6 * k + 3 : 6 * k + 6])
+            E[:3, 3] = e[6 * k : 6 * k + 3]
+            T = np.eye(4)
+            T[:3, 3] = joint.offset_mm
+            out.append((T, E, joint.prismatic))
+        return out
+
+    def camera_point(mats, p, q):
+        branches = []
+        for part in (mats[:n_obj], mats[n_obj:]):
+            M = np.eye(4)
+            for T, E, prismatic in part:
+                M = M @ T
+                if prismatic:
+                    S = np.eye(4)
+                    S[0, 3] = q
+                    M = M @ S
+                M = M @ E
+            branches.append(M)
+        return np.linalg.inv(branches[1]) @ branches[0] @ p
+
+    def image(mats, x, y):
+        p = np.array([x, y, 0.0, 1.0])
+        c0, c1 = camera_point(mats, p, 0.0), camera_point(mats, p, 1.0)
+        q = -c0[0] / (c1[0] - c0[0])
+        c = camera_point(mats, p, q)
+        u = c[1] / (c[2] + cam.focal_length_mm)
+        return q, cam.focal_length_mm * (u + cam.k1 * u**3)
+
+    nominal = matrices(np.zeros(len(study.sources)))
+    ideal = [image(nominal, x, y) for x, y in points]
+    slope = image(nominal, 1.0, 0.0)[0] - image(nominal, 0.0, 0.0)[0]  # d q / d x
+    out = np.empty((len(errors), len(points), 2))
+    for i, e in enumerate(errors):
+        mats = matrices(e)
+        for j, (x, y) in enumerate(points):
+            q, yi = image(mats, x, y)
+            out[i, j] = (q - ideal[j][0]) / slope, yi - ideal[j][1]
+    return out
+
+
+def _errors(study, n, seed=0):
+    scale = np.where(np.array(study.kinds) == "linear", 0.01, 5e-5)
+    return np.random.default_rng(seed).normal(size=(n, len(study.sources))) * scale
+
+
+def _best(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return min(times)
+
+
+def model_rates(study, quick):
+    P, model = study.field_mm, study.model
+    n = 10_000
+    E = _errors(study, n)
+    J = model.jacobian(P).reshape(-1, len(study.sources))
+    model.image_error(E[:10], P)  # compile or load the kernel
+    exact, linear = [], []
+    for _ in range(5 if quick else 15):
+        exact.append(_best(lambda: model.image_error(E, P), 1))
+        linear.append(_best(lambda: E @ J.T, 1))
+    loop_n = 8 if quick else 40
+    loop = _best(lambda: plain_loop(study, E[:loop_n], P), 1)
+    check = plain_loop(study, E[:3], P)
+    ex, ey = model.image_error(E[:3], P)
+    agreement = float(max(np.abs(check[..., 0] - ex).max(), np.abs(check[..., 1] - ey).max()))
+    m = len(P)
+    return {
+        "exact_per_s": n * m / min(exact),
+        "loop_per_s": loop_n * m / loop,
+        "linear_per_s": n * m / min(linear),
+        "loop_vs_exact_max_diff_mm": agreement,
+    }
+
+
+def profile_rate(study):
+    from .montecarlo import pixel_errors
+    from .sampling import space_for
+
+    space = space_for(study)
+    u = np.random.default_rng(1).random((2048, space.dimension))
+    machines = space.map(u)
+    t = _best(lambda: pixel_errors(study, machines), 3)
+    return 2048 * len(study.field_mm) / t
+
+
+def _child(args):
+    """Wall time and peak RSS (MB) of a tolalloc command in a child process."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    t = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "tolalloc", *args], capture_output=True, text=True)
+    wall = time.perf_counter() - t
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr)
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return wall, max(peak, before) / 1024.0, proc.stdout
+
+
+def run(quick=False, study_path=PAPER) -> dict:
+    from .sobol import sobol
+
+    study = load_study(study_path)
+    out = {"quick": quick, "study": str(study_path), "field_points": len(study.field_mm)}
+    out |= model_rates(study, quick)
+    out["exact_profiles_per_s"] = profile_rate(study)
+    out["ratio_exact_loop"] = out["exact_per_s"] / out["loop_per_s"]
+    out["ratio_exact_linear"] = out["exact_per_s"] / out["linear_per_s"]
+    out |= {
+        "simulate_1e6_peak_mb": None,
+        "simulate_1e6_s": None,
+        "sobol_n4096_s": None,
+        "sobol_n4096_model_s": None,
+        "review_s": None,
+    }
+    if quick:
+        out["skipped"] = ["simulate_1e6_peak_mb", "sobol_n4096_s", "review_s"]
+        return out
+    wall, peak, _ = _child(["simulate", str(study_path), "--samples", "1000000", "--json"])
+    out["simulate_1e6_s"], out["simulate_1e6_peak_mb"] = wall, peak
+    t = time.perf_counter()
+    result = sobol(study, 4096)
+    out["sobol_n4096_s"] = time.perf_counter() - t
+    out["sobol_n4096_model_s"] = result.timing["model_s"]
+    with tempfile.TemporaryDirectory() as tmp:
+        out["review_s"] = _child(["review", str(study_path), "-o", str(Path(tmp) / "r.html")])[0]
+    return out
+
+
+TARGETS = {
+    "ratio_exact_loop": (">=", 300),
+    "ratio_exact_linear": (">=", 0.3),
+    "simulate_1e6_peak_mb": ("<", 1024),
+}
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(
+        prog="python -m tolalloc.bench", description=__doc__.split("\n")[0]
+    )
+    parser.add_argument("--quick", action="store_true", help="skip the long runs (under 50 s)")
+    parser.add_argument("--json", action="store_true", help="print JSON only")
+    args = parser.parse_args(argv)
+    result = run(args.quick)
+    if args.json:
+        print(json.dumps(result, indent=2))
+        return
+    for key, value in result.items():
+        target = TARGETS.get(key)
+        note = ""
+        if target and value is not None:
+            ok = value >= target[1] if target[0] == ">=" else value < target[1]
+            note = f"   target {target[0]} {target[1]}: {'met' if ok else 'MISSED'}"
+        shown = f"{value:.4g}" if isinstance(value, float) else value
+        print(f"{key:24s} {shown}{note}")
+
+
+if __name__ == "__main__":
+    main()
