@@ -8,22 +8,13 @@ import pandas as pd
 from .errors import TolallocError
 
 
-def read_numeric_csv(path, allowed, required=()) -> pd.DataFrame:
-    """Read a CSV whose every cell is a finite number.
-
-    Parameters
-    ----------
-    path : path-like
-    allowed : iterable of str
-        Column names that may appear.
-    required : iterable of str
-        Column names that must appear.
+def read_csv_text(path, allowed, required=()) -> pd.DataFrame:
+    """Read a CSV as text cells, checking its columns.
 
     Raises
     ------
     TolallocError
-        Unreadable file, unknown or missing column, or a cell that is not a
-        finite number (naming its data row, counted from 1, and column).
+        Unreadable file, unknown or missing column, or no data rows.
     """
     path = str(path)
     try:
@@ -42,12 +33,26 @@ def read_numeric_csv(path, allowed, required=()) -> pd.DataFrame:
             raise TolallocError("missing required column", path, col)
     if len(df) == 0:
         raise TolallocError("no data rows", path)
-    return df.apply(lambda col: _to_numbers(col, path))
+    return df
 
 
-def _to_numbers(col: pd.Series, path: str) -> pd.Series:
-    values = pd.to_numeric(col.str.strip(), errors="coerce")
+def read_numeric_csv(path, allowed, required=()) -> pd.DataFrame:
+    """Read a CSV whose every cell is a finite number (see :func:`read_csv_text`).
+
+    A cell that is not a finite number is reported by its data row, counted
+    from 1, and column.
+    """
+    df = read_csv_text(path, allowed, required)
+    return df.apply(lambda col: to_numbers(col, str(path)))
+
+
+def to_numbers(col: pd.Series, path: str, allow_empty=False) -> pd.Series:
+    """A text column as floats; empty cells become NaN where ``allow_empty``."""
+    text = col.str.strip()
+    values = pd.to_numeric(text, errors="coerce")
     bad = ~np.isfinite(values.to_numpy(dtype=float))
+    if allow_empty:
+        bad &= text.to_numpy() != ""
     if bad.any():
         i = int(np.argmax(bad))
         raise TolallocError(

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
+from .csvio import read_csv_text, to_numbers
 from .errors import TolallocError
 
 THRESHOLD_PCT = 5.0
@@ -27,40 +28,17 @@ def read_measurements(study, path) -> pd.DataFrame:
     (the key point's measured image coordinate, pixels).
     """
     path = str(path)
-    try:
-        df = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False)
-    except FileNotFoundError:
-        raise TolallocError("file not found", path) from None
-    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise TolallocError(f"not a readable CSV file ({exc})", path) from None
-    df.columns = [c.strip() for c in df.columns]
-    for col in df.columns:
-        if col not in _COLUMNS:
-            raise TolallocError(f"unknown column; expected {', '.join(_COLUMNS)}", path, col)
-    for col in ("source", "value", "x_mm", "y_mm"):
-        if col not in df.columns:
-            raise TolallocError("missing required column", path, col)
+    df = read_csv_text(path, _COLUMNS, required=("source", "value", "x_mm", "y_mm"))
     if "x_px" not in df.columns and "y_px" not in df.columns:
         raise TolallocError("missing column: give x_px, y_px or both", path, "x_px")
-    if len(df) == 0:
-        raise TolallocError("no data rows", path)
     df["source"] = df["source"].str.strip()
     unknown = sorted(set(df.source) - set(study.sources))
     if unknown:
         row = int(np.argmax(df.source == unknown[0]))
         raise TolallocError(f"row {row + 1}: unknown source {unknown[0]!r}", path, "source")
     for col in [c for c in _COLUMNS[1:] if c in df.columns]:
-        text = df[col].str.strip()
-        values = pd.to_numeric(text, errors="coerce")
-        bad = ~np.isfinite(values.to_numpy(dtype=float))
-        if col.endswith("_px"):
-            bad &= text != ""  # a key point may be measured in one direction only
-        if bad.any():
-            i = int(np.argmax(bad))
-            raise TolallocError(
-                f"row {i + 1}: expected a finite number, got {df[col].iloc[i]!r}", path, col
-            )
-        df[col] = values.astype(float)
+        # a key point may be measured in one direction only: empty pixel cells are allowed
+        df[col] = to_numbers(df[col], path, allow_empty=col.endswith("_px"))
     return df
 
 
