@@ -160,3 +160,23 @@ def test_rail_profile_on_a_camera_that_rides_the_rail():
             rx, ry = reference.image_error(CAMERA_RIDES, (72.0, 8.64e-3), errors_at, p, S)
             assert ex[i, j] == pytest.approx(rx, abs=1e-11)
             assert ey[i, j] == pytest.approx(ry, abs=1e-11)
+
+
+@pytest.mark.parametrize("spec", [None, CAMERA_RIDES], ids=["paper", "camera_rides"])
+def test_profile_kernel_matches_the_numpy_path(paper, spec):
+    """RailProfiles take the numba kernel; any other callable takes numpy. Same numbers."""
+    from tolalloc.profiles import RailProfiles
+
+    model = paper.model if spec is None else ErrorModel(as_chain(spec), CAMERA)
+    rng = np.random.default_rng(11)
+    n, S = 50, len(model.sources)
+    static = random_errors(rng, n, S, 0.02, 2e-4)
+    rail = RailProfiles(n, (-500.0, 500.0))
+    rail.add_polynomial(2, rng.normal(size=(4, n)) * 0.003)
+    rail.add_periodic(0, np.full(n, 0.004), rng.uniform(0, 6, n), 10.0)
+    rail.add_table(4, [-500.0, 0.0, 500.0], [1e-5, -2e-5, 3e-5])
+    rail.add_constant(3, rng.normal(size=n) * 1e-5)
+    kernel = model.image_error(static, paper.field_mm, rail)
+    numpy = model.image_error(static, paper.field_mm, lambda q, extra=None: rail(q, extra))
+    for a, b in zip(kernel, numpy, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)

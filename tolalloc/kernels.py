@@ -166,3 +166,152 @@ def image_error(
             out_y[i],
         )
     return out_x, out_y
+
+
+@nb.njit(cache=True, inline="always")
+def _rotate(c, s, x, y, z, inverse):
+    """``Rz @ Ry @ Rx`` (or its transpose) applied to ``(x, y, z)``; c, s: cosines, sines."""
+    if inverse:
+        x, y = c[2] * x + s[2] * y, c[2] * y - s[2] * x
+        x, z = c[1] * x - s[1] * z, c[1] * z + s[1] * x
+        y, z = c[0] * y + s[0] * z, c[0] * z - s[0] * y
+        return x, y, z
+    y, z = c[0] * y - s[0] * z, s[0] * y + c[0] * z
+    x, z = c[1] * x + s[1] * z, c[1] * z - s[1] * x
+    x, y = c[2] * x - s[2] * y, s[2] * x + c[2] * y
+    return x, y, z
+
+
+@nb.njit(cache=True)
+def _rail_values(
+    i, q, const, kinds, comps, cstart, clen, scal, coef, tx, ty, tstart, tlen, sa, sb, out
+):
+    """The rail's six errors of machine ``i`` at rail position ``q`` into ``out``."""
+    for k in range(6):
+        out[k] = const[i, k]
+    for p in range(kinds.shape[0]):
+        if kinds[p] == 0:  # power series in s over the travel, Horner
+            s = sa * q + sb
+            v = coef[i, cstart[p] + clen[p] - 1]
+            for k in range(clen[p] - 2, -1, -1):
+                v = v * s + coef[i, cstart[p] + k]
+        elif kinds[p] == 1:  # amplitude * sin(k q + phase)
+            v = coef[i, cstart[p]] * np.sin(scal[p] * q + coef[i, cstart[p] + 1])
+        else:
+            a, b = tstart[p], tstart[p] + tlen[p]
+            v = np.interp(q, tx[a:b], ty[a:b])
+        out[comps[p]] += v
+
+
+@nb.njit(parallel=True, cache=True, error_model="numpy")
+def profile_image_error(
+    errors,
+    offsets,
+    n_object,
+    rail,
+    px,
+    py,
+    f,
+    k1,
+    x_ideal,
+    y_ideal,
+    d_nominal,
+    x_origin,
+    const,
+    kinds,
+    comps,
+    cstart,
+    clen,
+    scal,
+    coef,
+    tx,
+    ty,
+    tstart,
+    tlen,
+    sa,
+    sb,
+    steps,
+):
+    """Exact image error with rail errors that vary along the travel.
+
+    The same algorithm as :meth:`tolalloc.model.ErrorModel._camera_points_along_rail`
+    (a Newton step with the profile-free slope, then guarded secant steps), one
+    machine and point at a time. ``errors`` has zeros at the rail's six entries;
+    ``const`` and the packed parts (:meth:`tolalloc.profiles.RailProfiles.packed`)
+    give the rail's errors.
+    """
+    n, m, J = errors.shape[0], px.shape[0], offsets.shape[0] - 1
+    out_x = np.empty((n, m))
+    out_y = np.empty((n, m))
+    scratch = np.empty((n, 8, 3, 4))
+    varies = np.zeros(6, dtype=np.bool_)
+    for p in range(comps.shape[0]):
+        varies[comps[p]] = True
+    camera_side = rail >= n_object
+    for i in nb.prange(n):
+        w8 = scratch[i]
+        op, oq, cp_, cq, E, tmp, A, B = w8[0], w8[1], w8[2], w8[3], w8[4], w8[5], w8[6], w8[7]
+        _branch(errors[i], offsets, 0, n_object, rail, op, oq, E, tmp)
+        _branch(errors[i], offsets, n_object, J, rail, cp_, cq, E, tmp)
+        if not camera_side:  # p = A @ (q x + E_rail @ B @ p)
+            _invert(cp_, A)
+            _compose(A, op, tmp)
+            B[:, :] = oq
+        else:  # p = A @ E_rail^-1 @ (B @ p - q x)
+            _invert(cq, A)
+            _invert(cp_, B)
+            _compose(B, op, tmp)
+        nominal = -A[0, 0] if camera_side else A[0, 0]
+        vals = np.empty(6)
+        c = np.cos(const[i, 3:])
+        s = np.sin(const[i, 3:])
+        for j in range(m):
+            wx = B[0, 0] * px[j] + B[0, 1] * py[j] + B[0, 3]
+            wy = B[1, 0] * px[j] + B[1, 1] * py[j] + B[1, 3]
+            wz = B[2, 0] * px[j] + B[2, 1] * py[j] + B[2, 3]
+            q_prev = -(A[0, 0] * wx + A[0, 1] * wy + A[0, 2] * wz + A[0, 3]) / nominal
+            q = q_prev
+            f_prev = 0.0
+            for it in range(steps + 1):
+                _rail_values(
+                    i,
+                    q,
+                    const,
+                    kinds,
+                    comps,
+                    cstart,
+                    clen,
+                    scal,
+                    coef,
+                    tx,
+                    ty,
+                    tstart,
+                    tlen,
+                    sa,
+                    sb,
+                    vals,
+                )
+                for k in range(3):
+                    if varies[3 + k]:
+                        c[k], s[k] = np.cos(vals[3 + k]), np.sin(vals[3 + k])
+                if camera_side:
+                    x, y, z = _rotate(c, s, wx - vals[0] - q, wy - vals[1], wz - vals[2], True)
+                else:
+                    x, y, z = _rotate(c, s, wx, wy, wz, False)
+                    x, y, z = x + vals[0] + q, y + vals[1], z + vals[2]
+                X = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + A[0, 3]
+                if it == steps:
+                    Y = A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + A[1, 3]
+                    Z = A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + A[2, 3]
+                    u = Y / (Z + f)
+                    out_x[i, j] = -q * d_nominal - x_origin - x_ideal[j]
+                    out_y[i, j] = f * u * (1.0 + k1 * u * u) - y_ideal[j]
+                    break
+                slope = nominal
+                if it > 0:
+                    secant = (X - f_prev) / (q - q_prev)
+                    if abs(secant / nominal - 1.0) < 0.5:  # else rounding noise near convergence
+                        slope = secant
+                q_prev, f_prev = q, X
+                q = q - X / slope
+    return out_x, out_y

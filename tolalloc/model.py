@@ -16,6 +16,7 @@ import numpy as np
 
 from .camera import LineScanCamera
 from .chain import Chain
+from .profiles import RailProfiles
 from .transforms import generator_action, invert, rotate_xyz
 
 #: Steps of the crossing solve once rail errors vary with rail position: one
@@ -119,6 +120,41 @@ class ErrorModel:
         v = rail_frame(q)
         return q, camera(v, 1), camera(v, 2)
 
+    def _kernel_arguments(self, points):
+        chain = self.chain
+        offsets = np.array([j.offset_mm for j in chain.joints] + [(0.0, 0.0, 0.0)], dtype=float)
+        rail = [j.prismatic for j in chain.joints].index(True)
+        P = np.atleast_2d(np.asarray(points, dtype=float))
+        return (
+            offsets,
+            len(chain.object),
+            rail,
+            np.ascontiguousarray(P[:, 0]),
+            np.ascontiguousarray(P[:, 1]),
+        )
+
+    def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal):
+        from . import kernels
+
+        errors = np.array(errors, dtype=float, ndmin=2)
+        cols = self._rail_columns
+        constant = rail.constant + errors[:, cols]
+        errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
+        return kernels.profile_image_error(
+            errors,
+            *self._kernel_arguments(points),
+            self.camera.focal_length_mm,
+            self.camera.k1,
+            x_ideal,
+            y_ideal,
+            float(self._d_nominal[0]),
+            float(self._x_origin),
+            np.ascontiguousarray(constant),
+            *rail.packed(),
+            *rail.s_map(),
+            NEWTON_STEPS,
+        )
+
     def _kernel(self, errors, points, x_ideal, y_ideal):
         from . import kernels
 
@@ -160,6 +196,8 @@ class ErrorModel:
         x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
         if rail is None:
             return self._kernel(errors, points, x_ideal[0], y_ideal[0])
+        if isinstance(rail, RailProfiles):
+            return self._profile_kernel(errors, points, rail, x_ideal[0], y_ideal[0])
         x_img, y_img = self.image(errors, points, rail)
         return x_img - x_ideal, y_img - y_ideal
 

@@ -28,9 +28,8 @@ class RailProfiles:
     def __init__(self, n: int, travel_mm):
         self.n = n
         self.lo, self.hi = travel_mm
-        self._parts = []  # (component, function of q (n, m) -> (n, m))
+        self.parts = []  # (kind, component, data): poly (C,), periodic (a, p, k), table (x, y)
         self.constant = np.zeros((n, 6))
-        self.components_varying = set()
 
     def add_constant(self, component: int, values):
         self.constant[:, component] += values
@@ -38,26 +37,36 @@ class RailProfiles:
     def add_polynomial(self, component: int, coefficients):
         """Legendre ``coefficients`` (deg + 1, n) over the travel mapped to [-1, 1]."""
         # Power series evaluate 3x faster than Legendre (Clenshaw) series here.
-        C = (_legendre_to_power(len(coefficients)) @ coefficients)[:, :, None]
-        self._add(component, lambda q: polynomial.polyval(self._s(q), C, tensor=False))
+        self.parts.append(
+            ("poly", component, (_legendre_to_power(len(coefficients)) @ coefficients,))
+        )
 
     def add_periodic(self, component: int, amplitude, phase, period_mm: float):
-        a, p, k = amplitude[:, None], phase[:, None], 2.0 * np.pi / period_mm
-        self._add(component, lambda q: a * np.sin(k * q + p))
+        self.parts.append(("periodic", component, (amplitude, phase, 2.0 * np.pi / period_mm)))
 
     def add_table(self, component: int, position_mm, values):
-        self._add(component, lambda q: np.interp(q, position_mm, values))
+        self.parts.append(("table", component, (np.asarray(position_mm), np.asarray(values))))
 
-    def _add(self, component, fn):
-        self._parts.append((component, fn))
-        self.components_varying.add(component)
-
-    def _s(self, q):
-        return (2.0 * q - (self.lo + self.hi)) / (self.hi - self.lo)
+    @property
+    def components_varying(self) -> set:
+        return {c for _, c, _ in self.parts}
 
     @property
     def varies(self) -> bool:
-        return bool(self._parts)
+        return bool(self.parts)
+
+    def s_map(self):
+        """``(a, b)`` with ``s = a q + b`` mapping the travel onto [-1, 1]."""
+        return 2.0 / (self.hi - self.lo), -(self.lo + self.hi) / (self.hi - self.lo)
+
+    def _value(self, kind, data, q):
+        if kind == "poly":
+            a, b = self.s_map()
+            return polynomial.polyval(a * q + b, data[0][:, :, None], tensor=False)
+        if kind == "periodic":
+            amplitude, phase, k = data
+            return amplitude[:, None] * np.sin(k * q + phase[:, None])
+        return np.interp(q, *data)
 
     def __call__(self, q, extra=None):
         """Running errors at rail positions ``q`` (n, m), in mm and rad.
@@ -76,9 +85,41 @@ class RailProfiles:
         """
         const = self.constant if extra is None else self.constant + extra
         out = [const[:, k, None] for k in range(6)]
-        for component, fn in self._parts:
-            out[component] = out[component] + fn(q)
+        for kind, component, data in self.parts:
+            out[component] = out[component] + self._value(kind, data, q)
         return out
+
+    def packed(self):
+        """The parts as flat arrays for :func:`tolalloc.kernels.profile_image_error`."""
+        kinds, comps, starts, lens, scal, tstart, tlen = [], [], [], [], [], [], []
+        columns, tx, ty = [], [], []
+        for kind, component, data in self.parts:
+            kinds.append(("poly", "periodic", "table").index(kind))
+            comps.append(component)
+            starts.append(sum(len(c) for c in columns))
+            tstart.append(sum(len(x) for x in tx))
+            if kind == "poly":
+                block, k, x, y = data[0], 0.0, [], []
+            elif kind == "periodic":
+                block, k, x, y = np.vstack([data[0], data[1]]), data[2], [], []
+            else:
+                block, k, (x, y) = np.zeros((0, self.n)), 0.0, data
+            columns.append(block)
+            lens.append(len(block))
+            scal.append(k)
+            tlen.append(len(x))
+            tx.append(np.asarray(x, float))
+            ty.append(np.asarray(y, float))
+        coef = np.ascontiguousarray(np.vstack(columns).T) if columns else np.zeros((self.n, 0))
+        ints = [np.array(v, dtype=np.int64) for v in (kinds, comps, starts, lens, tstart, tlen)]
+        return (
+            *ints[:4],
+            np.array(scal, float),
+            coef,
+            np.concatenate(tx),
+            np.concatenate(ty),
+            *ints[4:],
+        )
 
 
 def scaled_legendre(shape_coefficients, amplitude, centre):
