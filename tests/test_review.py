@@ -253,3 +253,22 @@ def test_report_in_a_real_browser(review_html):
     assert all(u.startswith(("file:", "data:")) for u in requests), requests
     assert shot.stat().st_size > 10_000
     shutil.copy(shot, folder / "kept.png")
+
+
+def test_review_reports_an_infeasible_allocation(paper_text, tmp_path):
+    path = tmp_path / "tight.toml"
+    path.write_text(study_text(paper_text).replace("x_px = 2.0", "x_px = 0.1"))
+    review = run_review(tolalloc.load_study(path), samples=2048, sobol_samples=64)
+    assert review.allocation is None and "binding" in review.allocation_error
+    page = Outline(review.to_html())
+    assert page.ids.get("allocation-error") == "pre" and "fig-bands" not in page.ids
+    assert review.to_dict()["allocation"]["status"] == "infeasible"
+
+
+def test_review_without_allocation(paper_text, tmp_path):
+    path = tmp_path / "plain.toml"
+    path.write_text(study_text(paper_text).replace("enabled = true", "enabled = false"))
+    review = run_review(tolalloc.load_study(path), samples=2048, sobol_samples=64)
+    page = Outline(review.to_html())
+    assert "allocation" not in page.ids and {"summary", "sources", "montecarlo"} <= set(page.ids)
+    assert "allocation" not in review.to_dict()
