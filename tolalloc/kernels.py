@@ -183,10 +183,13 @@ def _rotate(c, s, x, y, z, inverse):
 
 
 @nb.njit(cache=True)
-def _rail_values(
-    i, q, const, kinds, comps, cstart, clen, scal, coef, tx, ty, tstart, tlen, sa, sb, out
-):
-    """The rail's six errors of machine ``i`` at rail position ``q`` into ``out``."""
+def _rail_values(i, q, const, profile, out):
+    """The rail's six errors of machine ``i`` at rail position ``q`` into ``out``.
+
+    ``profile`` is :meth:`tolalloc.profiles.RailProfiles.packed` with the
+    travel's ``s = sa q + sb`` map appended.
+    """
+    kinds, comps, cstart, clen, scal, coef, tx, ty, tstart, tlen, sa, sb = profile
     for k in range(6):
         out[k] = const[i, k]
     for p in range(kinds.shape[0]):
@@ -218,18 +221,7 @@ def profile_image_error(
     d_nominal,
     x_origin,
     const,
-    kinds,
-    comps,
-    cstart,
-    clen,
-    scal,
-    coef,
-    tx,
-    ty,
-    tstart,
-    tlen,
-    sa,
-    sb,
+    profile,
     steps,
 ):
     """Exact image error with rail errors that vary along the travel.
@@ -245,6 +237,7 @@ def profile_image_error(
     out_y = np.empty((n, m))
     scratch = np.empty((n, 8, 3, 4))
     varies = np.zeros(6, dtype=np.bool_)
+    comps = profile[1]
     for p in range(comps.shape[0]):
         varies[comps[p]] = True
     camera_side = rail >= n_object
@@ -273,24 +266,7 @@ def profile_image_error(
             q = q_prev
             f_prev = 0.0
             for it in range(steps + 1):
-                _rail_values(
-                    i,
-                    q,
-                    const,
-                    kinds,
-                    comps,
-                    cstart,
-                    clen,
-                    scal,
-                    coef,
-                    tx,
-                    ty,
-                    tstart,
-                    tlen,
-                    sa,
-                    sb,
-                    vals,
-                )
+                _rail_values(i, q, const, profile, vals)
                 for k in range(3):
                     if varies[3 + k]:
                         c[k], s[k] = np.cos(vals[3 + k]), np.sin(vals[3 + k])

@@ -120,17 +120,25 @@ class ErrorModel:
         v = rail_frame(q)
         return q, camera(v, 1), camera(v, 2)
 
-    def _kernel_arguments(self, points):
+    def _kernel_arguments(self, points, x_ideal, y_ideal):
+        """The arguments both kernels start with: chain, points, camera, ideal image."""
         chain = self.chain
         offsets = np.array([j.offset_mm for j in chain.joints] + [(0.0, 0.0, 0.0)], dtype=float)
         rail = [j.prismatic for j in chain.joints].index(True)
         P = np.atleast_2d(np.asarray(points, dtype=float))
+        cam = self.camera
         return (
             offsets,
             len(chain.object),
             rail,
             np.ascontiguousarray(P[:, 0]),
             np.ascontiguousarray(P[:, 1]),
+            cam.focal_length_mm,
+            cam.k1,
+            x_ideal,
+            y_ideal,
+            float(self._d_nominal[0]),
+            float(self._x_origin),
         )
 
     def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal):
@@ -138,44 +146,17 @@ class ErrorModel:
 
         errors = np.array(errors, dtype=float, ndmin=2)
         cols = self._rail_columns
-        constant = rail.constant + errors[:, cols]
+        constant = np.ascontiguousarray(rail.constant + errors[:, cols])
         errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
-        return kernels.profile_image_error(
-            errors,
-            *self._kernel_arguments(points),
-            self.camera.focal_length_mm,
-            self.camera.k1,
-            x_ideal,
-            y_ideal,
-            float(self._d_nominal[0]),
-            float(self._x_origin),
-            np.ascontiguousarray(constant),
-            *rail.packed(),
-            *rail.s_map(),
-            NEWTON_STEPS,
-        )
+        profile = (*rail.packed(), *rail.s_map())
+        args = self._kernel_arguments(points, x_ideal, y_ideal)
+        return kernels.profile_image_error(errors, *args, constant, profile, NEWTON_STEPS)
 
     def _kernel(self, errors, points, x_ideal, y_ideal):
         from . import kernels
 
-        chain = self.chain
-        offsets = np.array([j.offset_mm for j in chain.joints] + [(0.0, 0.0, 0.0)], dtype=float)
-        rail = [j.prismatic for j in chain.joints].index(True)
-        P = np.atleast_2d(np.asarray(points, dtype=float))
-        return kernels.image_error(
-            np.ascontiguousarray(np.atleast_2d(errors), dtype=float),
-            offsets,
-            len(chain.object),
-            rail,
-            np.ascontiguousarray(P[:, 0]),
-            np.ascontiguousarray(P[:, 1]),
-            self.camera.focal_length_mm,
-            self.camera.k1,
-            x_ideal,
-            y_ideal,
-            float(self._d_nominal[0]),
-            float(self._x_origin),
-        )
+        errors = np.ascontiguousarray(np.atleast_2d(errors), dtype=float)
+        return kernels.image_error(errors, *self._kernel_arguments(points, x_ideal, y_ideal))
 
     @property
     def _rail_columns(self):
