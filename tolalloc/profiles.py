@@ -48,10 +48,6 @@ class RailProfiles:
         self.parts.append(("table", component, (np.asarray(position_mm), np.asarray(values))))
 
     @property
-    def components_varying(self) -> set:
-        return {c for _, c, _ in self.parts}
-
-    @property
     def varies(self) -> bool:
         return bool(self.parts)
 
