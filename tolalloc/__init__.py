@@ -12,31 +12,33 @@ figures::
     tolalloc.allocate(study, 0.5, 0.5)         # cheapest verified bands
     tolalloc.plot_sweep(tolalloc.sweep(study, 0.4, 3.0, 12))   # cost against budget
     tolalloc.run_review(study).to_html()       # the design-review report
+
+Names are imported on first use, so that a command loads only what it needs
+(cvxpy alone takes most of a second).
 """
 
-from .allocation import allocate, sweep
+from importlib import import_module
+
 from .errors import TolallocError
-from .evaluate import evaluate
-from .montecarlo import simulate
-from .plots import plot_sweep
-from .review import run_review
-from .sensitivity import jacobian_px, sensitivity_table
-from .sobol import sobol
 from .study import Study, load_study
 from .version import __version__
 
-__all__ = [
-    "allocate",
-    "sweep",
-    "Study",
-    "TolallocError",
-    "evaluate",
-    "jacobian_px",
-    "load_study",
-    "plot_sweep",
-    "run_review",
-    "sensitivity_table",
-    "simulate",
-    "sobol",
-    "__version__",
-]
+_LAZY = {
+    "allocate": "allocation",
+    "sweep": "allocation",
+    "evaluate": "evaluate",
+    "simulate": "montecarlo",
+    "plot_sweep": "plots",
+    "run_review": "review",
+    "jacobian_px": "sensitivity",
+    "sensitivity_table": "sensitivity",
+    "sobol": "sobol",
+}
+
+__all__ = ["Study", "TolallocError", "load_study", "__version__", *_LAZY]
+
+
+def __getattr__(name):
+    if name in _LAZY:
+        return getattr(import_module(f".{_LAZY[name]}", __name__), name)
+    raise AttributeError(f"module 'tolalloc' has no attribute {name!r}")

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cvxpy as cp
 import numpy as np
 
 from ._reader import Reader
@@ -48,6 +47,7 @@ class CostModel:
         Writing it in ``x`` keeps the solver's auxiliary variables near 1 when
         ``unit`` is the band's current size.
         """
+        import cvxpy as cp  # here, not at the top: loading a study must not pay for cvxpy
         if self.model == "exponential":
             return self.weight * (self.A + self.B * cp.exp(-self.m * unit * x))
         scale = self.B * unit ** (-self.exponent)
