@@ -25,16 +25,18 @@ from .version import __version__
 
 _LAZY = {
     "allocate": "allocation",
+    "evaluate": "evaluation",
+    "sobol": "ranking",
     "sweep": "allocation",
-    "evaluate": "evaluate",
     "simulate": "montecarlo",
     "plot_sweep": "plots",
     "run_review": "review",
     "jacobian_px": "sensitivity",
     "sensitivity_table": "sensitivity",
-    "sobol": "sobol",
 }
 
+# No module is named like a function here: importing it would bind the module,
+# not the function, on the package (and this hook would never be asked).
 __all__ = ["Study", "TolallocError", "load_study", "__version__", *_LAZY]
 
 

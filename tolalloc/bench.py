@@ -148,7 +148,7 @@ def _child(args):
 
 
 def run(quick=False, study_path=PAPER) -> dict:
-    from .sobol import sobol
+    from .ranking import sobol
 
     study = load_study(study_path)
     out = {"quick": quick, "study": str(study_path), "field_points": len(study.field_mm)}

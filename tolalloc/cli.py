@@ -93,8 +93,8 @@ def evaluate(
     as_json: JsonOpt = False,
 ):
     """Exact image error of given machines (error vectors in drawing units)."""
-    from .evaluate import evaluate as run
-    from .evaluate import read_errors, read_points
+    from .evaluation import evaluate as run
+    from .evaluation import read_errors, read_points
 
     s = load_study(study)
     df = run(s, read_errors(s, errors), read_points(points) if points is not None else None)
@@ -222,8 +222,8 @@ def sobol(
     as_json: JsonOpt = False,
 ):
     """Sobol indices (SALib): which error sources drive the image error over their bands."""
-    from .sobol import check_power_of_two
-    from .sobol import sobol as run
+    from .ranking import check_power_of_two
+    from .ranking import sobol as run
 
     check_power_of_two(samples)
     s = load_study(study)
@@ -500,8 +500,8 @@ def review(
     import time
 
     from .files import write_atomic
+    from .ranking import check_power_of_two
     from .review import STEPS, run_review
-    from .sobol import check_power_of_two
 
     if samples is not None and samples <= 0:
         raise TolallocError(

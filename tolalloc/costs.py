@@ -48,6 +48,7 @@ class CostModel:
         ``unit`` is the band's current size.
         """
         import cvxpy as cp  # here, not at the top: loading a study must not pay for cvxpy
+
         if self.model == "exponential":
             return self.weight * (self.A + self.B * cp.exp(-self.m * unit * x))
         scale = self.B * unit ** (-self.exponent)

@@ -131,7 +131,7 @@ def run_review(study, samples=None, sobol_samples=None, seed=0, step=None) -> Re
     """Run every analysis of ``study``; ``step(name)`` is called as each begins."""
     from .allocation import InfeasibleBudget, allocate, sweep
     from .montecarlo import simulate
-    from .sobol import sobol
+    from .ranking import sobol
 
     samples = samples or DEFAULTS["samples"]
     sobol_samples = sobol_samples or DEFAULTS["sobol_samples"]
