@@ -230,3 +230,32 @@ def test_result_table(paper):
     assert set(df.change) <= {"tighter", "looser", "same"}
     assert df[df.locked].change.eq("same").all()
     assert df.cost_proposed.sum() == pytest.approx(r.cost)
+
+
+def test_going_round_the_loop_never_makes_the_drawing_dearer(paper, tmp_path):
+    from tolalloc.revisions import write_revision
+
+    first = allocate(paper, 1.0, 1.0, 0.9973, samples=4096, seed=5)
+    rev = tolalloc.load_study(write_revision(first, tmp_path / "revB.toml"))
+    again = allocate(rev, 1.0, 1.0, 0.9973, samples=4096, seed=5)
+    assert again.status == "verified"
+    assert again.cost <= again.cost_before + 1e-9
+    assert again.cost_before == pytest.approx(first.cost)
+
+
+def test_current_bands_that_verify_and_cost_less_are_kept(with_tolerances):
+    """Bands at the unrounded optimum verify; rounding down could only make a proposal dearer."""
+    study = linear_study(with_tolerances, "sutherland", 1.5)
+    first = allocate(study, 0.8, 0.8, 0.99, "rss", samples=4096, seed=2)
+    optimum = first.continuous
+    body = "".join(
+        f"{s} = {{ band = {optimum[s]!r}, min = 0.001, max = 10000, "
+        f'cost = {{ model = "sutherland", B = {b}, k = 1.5 }} }}\n'
+        for s, b in B_COST.items()
+    )
+    current = with_tolerances(body, "at_optimum.toml", replace=ONE_POINT)
+    again = allocate(current, 0.8, 0.8, 0.99, "rss", samples=4096, seed=2)
+    assert again.kept_current and again.status == "verified"
+    assert again.tolerances == pytest.approx(optimum)
+    assert again.cost == pytest.approx(again.cost_before)
+    assert again.attempts[-1].current and again.attempts[-1].passed

@@ -253,6 +253,7 @@ class Attempt:
     yield_ci: tuple
     passed: bool
     rounded: bool = False
+    current: bool = False
 
 
 @dataclass
@@ -264,6 +265,9 @@ class AllocationResult:
     status : str
         ``"verified"`` (the rounded bands' yield interval clears the target) or
         ``"unverified"``.
+    kept_current : bool
+        The current bands already verify and cost less than the proposal, so
+        they are the answer.
     tolerances : dict
         Source to proposed half-width (drawing units), locked sources included.
     continuous : dict
@@ -281,6 +285,7 @@ class AllocationResult:
     cost: float
     cost_before: float
     surrogate_scale: float
+    kept_current: bool = False
     attempts: list = field(default_factory=list)
     verification: object = None
     study: object = None
@@ -336,6 +341,7 @@ class AllocationResult:
                 "y": self.surrogate_scale * self.budget_px[1],
             },
             "surrogate_scale": self.surrogate_scale,
+            "kept_current": self.kept_current,
             "iterations": len(self.attempts),
             "attempts": [a.__dict__ | {"yield": a.yield_} for a in self.attempts],
             "samples": self.samples,
@@ -345,6 +351,10 @@ class AllocationResult:
 
 def total_cost(study, bands: dict) -> float:
     return float(sum(study.cost_of(n).value(t) for n, t in bands.items()))
+
+
+def _cost(study, free, T, locked) -> float:
+    return total_cost(study, dict(zip(free, T, strict=True)) | locked)
 
 
 def allocate(
@@ -377,7 +387,7 @@ def allocate(
     locked = {n: study.tolerances[n].half_width for n in stack.locked}
     attempts = []
 
-    def attempt(scale, rounded=None):
+    def attempt(scale, rounded=None, current=False):
         t0 = time.perf_counter()
         T = surrogate.solve((scale * budget[0], scale * budget[1])) if rounded is None else rounded
         attempt.solve_s += time.perf_counter() - t0
@@ -394,6 +404,7 @@ def allocate(
                 sim.yield_ci,
                 ok,
                 rounded is not None,
+                current,
             )
         )
         return T, trial, sim, ok
@@ -403,6 +414,13 @@ def allocate(
     T, _, _, _ = best
     R = np.maximum(round_down(T, stack.free, settings), stack.lower)
     _, trial, sim, ok = attempt(scale, rounded=R)
+    kept = False
+    if _cost(study, stack.free, stack.current, locked) < _cost(study, stack.free, R, locked):
+        # Going round the loop must never make the drawing dearer: the current
+        # bands stand if they verify and cost less than the proposal.
+        _, now_trial, now_sim, now_ok = attempt(1.0, rounded=stack.current, current=True)
+        if now_ok:
+            R, trial, sim, ok, kept = stack.current, now_trial, now_sim, True, True
     bands = dict(zip(stack.free, R, strict=True)) | locked
     return AllocationResult(
         status="verified" if ok else "unverified",
@@ -414,6 +432,7 @@ def allocate(
         cost=total_cost(study, bands),
         cost_before=total_cost(study, {n: study.tolerances[n].half_width for n in bands}),
         surrogate_scale=scale,
+        kept_current=kept,
         attempts=attempts,
         verification=sim,
         study=trial,

@@ -448,6 +448,11 @@ def _print_allocation(result, out_file):
         f"{result.surrogate_scale:.3g} x ({result.budget_px[0]:g}, {result.budget_px[1]:g}) px",
         highlight=False,
     )
+    if result.kept_current:
+        out.print(
+            "The current bands already meet the budget and cost less than a re-allocation: "
+            "they are kept."
+        )
     if out_file is not None:
         out.print(f"wrote {out_file}")
 
