@@ -91,6 +91,29 @@ def _branch(e, offsets, start, stop, rail, pre, post, E, tmp):
             _compose(post if after else pre, E, tmp)
 
 
+@nb.njit(cache=True)
+def _split(e, offsets, n_object, rail, w):
+    """The object-to-camera map of one machine around the rail, into ``w[6]``, ``w[7]``.
+
+    With rail errors ``E`` (zero in ``e``, so only the frames): object rides,
+    ``p_camera = A @ (q x + E @ B @ p)``; camera rides,
+    ``p_camera = A @ E^-1 @ (B @ p - q x)``, with ``A = w[6]``, ``B = w[7]``
+    (see :meth:`tolalloc.chain.Chain.rail_split`). ``w`` is (8, 3, 4) scratch.
+    """
+    J = offsets.shape[0] - 1
+    op, oq, cp_, cq, E, tmp, A, B = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
+    _branch(e, offsets, 0, n_object, rail, op, oq, E, tmp)
+    _branch(e, offsets, n_object, J, rail, cp_, cq, E, tmp)
+    if rail < n_object:
+        _invert(cp_, A)
+        _compose(A, op, tmp)
+        B[:, :] = oq
+    else:
+        _invert(cq, A)
+        _invert(cp_, B)
+        _compose(B, op, tmp)
+
+
 @nb.njit(cache=True, error_model="numpy")
 def _points(M, d0, d1, d2, px, py, f, k1, x_ideal, y_ideal, d_nominal, x_origin, out_x, out_y):
     """The crossing and projection of every point for one machine (1-D rows).
@@ -126,29 +149,18 @@ def image_error(
 
     Returns ``err_x`` (object mm) and ``err_y`` (image-plane mm), each (n, m).
     """
-    n, m, J = errors.shape[0], px.shape[0], offsets.shape[0] - 1
+    n, m = errors.shape[0], px.shape[0]
     out_x = np.empty((n, m))
     out_y = np.empty((n, m))
     scratch = np.empty((n, 8, 3, 4))
     for i in nb.prange(n):
         w = scratch[i]
-        op, oq, cp_, cq, E, tmp, L, M = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
-        _branch(errors[i], offsets, 0, n_object, rail, op, oq, E, tmp)
-        _branch(errors[i], offsets, n_object, J, rail, cp_, cq, E, tmp)
-        if rail < n_object:  # object rides: p = inv(cam) @ pre @ (q x + post @ p)
-            _invert(cp_, L)
-            _compose(L, op, tmp)
-            M[:, :] = L
-            _compose(M, oq, tmp)
-            sign = 1.0
-        else:  # camera rides: p = inv(post) @ (inv(pre) @ obj @ p - q x)
-            _invert(cq, L)
-            _invert(cp_, M)
-            _compose(M, op, tmp)
-            E[:, :] = L
-            _compose(E, M, tmp)
-            M[:, :] = E
-            sign = -1.0
+        _split(errors[i], offsets, n_object, rail, w)
+        A, M, tmp = w[6], w[5], w[4]
+        M[:, :] = A
+        _compose(M, w[7], tmp)  # M = A @ B: the map at q = 0
+        L = A
+        sign = 1.0 if rail < n_object else -1.0  # camera-side motion enters inverted
         _points(
             M,
             sign * L[0, 0],
@@ -232,7 +244,7 @@ def profile_image_error(
     ``const`` and the packed parts (:meth:`tolalloc.profiles.RailProfiles.packed`)
     give the rail's errors.
     """
-    n, m, J = errors.shape[0], px.shape[0], offsets.shape[0] - 1
+    n, m = errors.shape[0], px.shape[0]
     out_x = np.empty((n, m))
     out_y = np.empty((n, m))
     scratch = np.empty((n, 8, 3, 4))
@@ -243,17 +255,8 @@ def profile_image_error(
     camera_side = rail >= n_object
     for i in nb.prange(n):
         w8 = scratch[i]
-        op, oq, cp_, cq, E, tmp, A, B = w8[0], w8[1], w8[2], w8[3], w8[4], w8[5], w8[6], w8[7]
-        _branch(errors[i], offsets, 0, n_object, rail, op, oq, E, tmp)
-        _branch(errors[i], offsets, n_object, J, rail, cp_, cq, E, tmp)
-        if not camera_side:  # p = A @ (q x + E_rail @ B @ p)
-            _invert(cp_, A)
-            _compose(A, op, tmp)
-            B[:, :] = oq
-        else:  # p = A @ E_rail^-1 @ (B @ p - q x)
-            _invert(cq, A)
-            _invert(cp_, B)
-            _compose(B, op, tmp)
+        _split(errors[i], offsets, n_object, rail, w8)
+        A, B = w8[6], w8[7]
         nominal = -A[0, 0] if camera_side else A[0, 0]
         vals = np.empty(6)
         c = np.cos(const[i, 3:])
