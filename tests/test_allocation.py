@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 import tolalloc
-from tolalloc.allocation import Stackup, Surrogate, allocate, round_down, sweep
-from tolalloc.revisions import next_revision
+from tolalloc.analysis.allocation import Stackup, Surrogate, allocate, round_down, sweep
+from tolalloc.study.revisions import next_revision
 
 ONE_POINT = [
     ("x_mm = [-100.0, 100.0]", "x_mm = [30.0, 30.0]"),
@@ -233,7 +233,7 @@ def test_result_table(paper):
 
 
 def test_going_round_the_loop_never_makes_the_drawing_dearer(paper, tmp_path):
-    from tolalloc.revisions import write_revision
+    from tolalloc.study.revisions import write_revision
 
     first = allocate(paper, 1.0, 1.0, 0.9973, samples=4096, seed=5)
     rev = tolalloc.load_study(write_revision(first, tmp_path / "revB.toml"))

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 import tolalloc
-from tolalloc.backends import DaskBackend, LocalBackend
-from tolalloc.montecarlo import BLOCK_SIZE, run_blocks
+from tolalloc.analysis.backends import DaskBackend, LocalBackend
+from tolalloc.analysis.montecarlo import BLOCK_SIZE, run_blocks
 
 
 @pytest.fixture(scope="module")

@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import reference
 
-from tolalloc.camera import LineScanCamera
-from tolalloc.chain import Chain, Joint
-from tolalloc.model import ErrorModel
+from tolalloc.model.camera import LineScanCamera
+from tolalloc.model.chain import Chain, Joint
+from tolalloc.model.error_model import ErrorModel
 
 CAMERA = LineScanCamera(72.0, 8.64e-3, 0.007, 0.0304)
 
@@ -136,7 +136,7 @@ def test_single_linear_source_is_exact(paper):
 
 def test_rail_profile_on_a_camera_that_rides_the_rail():
     """Varying rail errors in the camera branch, against the brentq reference."""
-    from tolalloc.profiles import RailProfiles
+    from tolalloc.model.profiles import RailProfiles
 
     model = ErrorModel(as_chain(CAMERA_RIDES), CAMERA)
     rng = np.random.default_rng(8)
@@ -165,7 +165,7 @@ def test_rail_profile_on_a_camera_that_rides_the_rail():
 @pytest.mark.parametrize("spec", [None, CAMERA_RIDES], ids=["paper", "camera_rides"])
 def test_profile_kernel_matches_the_numpy_path(paper, spec):
     """RailProfiles take the numba kernel; any other callable takes numpy. Same numbers."""
-    from tolalloc.profiles import RailProfiles
+    from tolalloc.model.profiles import RailProfiles
 
     model = paper.model if spec is None else ErrorModel(as_chain(spec), CAMERA)
     rng = np.random.default_rng(11)

@@ -9,9 +9,9 @@ import reference
 from scipy import stats
 
 import tolalloc
-from tolalloc.backends import LocalBackend
-from tolalloc.montecarlo import BLOCK_SIZE, run_blocks, simulate
-from tolalloc.sampling import InputSpace
+from tolalloc.analysis.backends import LocalBackend
+from tolalloc.analysis.montecarlo import BLOCK_SIZE, run_blocks, simulate
+from tolalloc.analysis.sampling import InputSpace
 
 N = 64 * BLOCK_SIZE  # 131072
 
@@ -169,7 +169,7 @@ def test_different_seed_different_numbers(paper):
 
 
 def test_auto_samples_converges_and_reports(paper, monkeypatch):
-    from tolalloc import montecarlo
+    from tolalloc.analysis import montecarlo
 
     monkeypatch.setitem(montecarlo.AUTO, "start", 4 * BLOCK_SIZE)
     monkeypatch.setitem(montecarlo.AUTO, "yield_halfwidth", 0.01)

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 import tolalloc
-from tolalloc.review import run_review
+from tolalloc.report.review import run_review
 
 FAST = [("samples = 16384", "samples = 2048")]
 SECTIONS = ["summary", "machine", "sources", "montecarlo", "allocation", "provenance"]
@@ -126,7 +126,7 @@ def test_same_study_and_seed_same_report_but_the_date(review_html):
     import datetime
 
     fixed = datetime.date(2020, 1, 2)
-    from tolalloc.report import render
+    from tolalloc.report.html import render
 
     assert render(review, fixed) == render(review, fixed)
 

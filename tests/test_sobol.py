@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import tolalloc
-from tolalloc.ranking import sobol, sobol_indices
+from tolalloc.analysis.ranking import sobol, sobol_indices
 
 ISHIGAMI = {"S1": [0.313905, 0.442411, 0.0], "ST": [0.557589, 0.442411, 0.243684]}
 

@@ -3,7 +3,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from tolalloc.transforms import error_transform, invert, rotate_xyz, rotation_xyz, translation
+from tolalloc.model.transforms import error_transform, invert, rotate_xyz, rotation_xyz, translation
 
 
 def test_rotation_matches_scipy_extrinsic_xyz():

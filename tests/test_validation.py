@@ -8,7 +8,7 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from tolalloc.validation import read_measurements, validate
+from tolalloc.analysis.validation import read_measurements, validate
 
 DEGREES = np.array([-1.0, -0.5, 0.0, 0.5, 1.0]) * 3600  # arcsec, as in sec. 4.2
 

@@ -19,20 +19,20 @@ Names are imported on first use, so that a command loads only what it needs
 
 from importlib import import_module
 
-from .errors import TolallocError
-from .study import Study, load_study
-from .version import __version__
+from tolalloc.errors import TolallocError
+from tolalloc.study.loader import Study, load_study
+from tolalloc.version import __version__
 
 _LAZY = {
-    "allocate": "allocation",
-    "evaluate": "evaluation",
-    "sobol": "ranking",
-    "sweep": "allocation",
-    "simulate": "montecarlo",
-    "plot_sweep": "plots",
-    "run_review": "review",
-    "jacobian_px": "sensitivity",
-    "sensitivity_table": "sensitivity",
+    "allocate": "analysis.allocation",
+    "evaluate": "analysis.evaluation",
+    "sobol": "analysis.ranking",
+    "sweep": "analysis.allocation",
+    "simulate": "analysis.montecarlo",
+    "plot_sweep": "report.plots",
+    "run_review": "report.review",
+    "jacobian_px": "analysis.sensitivity",
+    "sensitivity_table": "analysis.sensitivity",
 }
 
 # No module is named like a function here: importing it would bind the module,

@@ -1,3 +1,3 @@
-from .cli import main
+from tolalloc.cli import main
 
 main()

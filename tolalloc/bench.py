@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .study import load_study
-from .transforms import rotation_xyz
+from tolalloc.model.transforms import rotation_xyz
+from tolalloc.study.loader import load_study
 
 PAPER = Path(__file__).resolve().parents[1] / "studies" / "line_scan_paper.toml"
 
@@ -125,8 +125,8 @@ def model_rates(study, quick):
 
 
 def profile_rate(study):
-    from .montecarlo import pixel_errors
-    from .sampling import space_for
+    from tolalloc.analysis.montecarlo import pixel_errors
+    from tolalloc.analysis.sampling import space_for
 
     space = space_for(study)
     u = np.random.default_rng(1).random((2048, space.dimension))
@@ -148,7 +148,7 @@ def _child(args):
 
 
 def run(quick=False, study_path=PAPER) -> dict:
-    from .ranking import sobol
+    from tolalloc.analysis.ranking import sobol
 
     study = load_study(study_path)
     out = {"quick": quick, "study": str(study_path), "field_points": len(study.field_mm)}

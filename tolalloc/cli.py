@@ -14,8 +14,8 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from .errors import TolallocError
-from .study import load_study
+from tolalloc.errors import TolallocError
+from tolalloc.study.loader import load_study
 
 app = typer.Typer(
     help="Monte Carlo tolerance allocation for line-scan vision inspection machines.",
@@ -53,7 +53,7 @@ def emit_json(obj) -> None:
 def sensitivity(study: StudyArg, as_json: JsonOpt = False):
     """First-order sensitivity of each source, its largest value over the field and
     its share of its group (linear or angular) per image direction (paper Fig. 5)."""
-    from .sensitivity import sensitivity_table
+    from tolalloc.analysis.sensitivity import sensitivity_table
 
     s = load_study(study)
     df = sensitivity_table(s)
@@ -93,8 +93,8 @@ def evaluate(
     as_json: JsonOpt = False,
 ):
     """Exact image error of given machines (error vectors in drawing units)."""
-    from .evaluation import evaluate as run
-    from .evaluation import read_errors, read_points
+    from tolalloc.analysis.evaluation import evaluate as run
+    from tolalloc.analysis.evaluation import read_errors, read_points
 
     s = load_study(study)
     df = run(s, read_errors(s, errors), read_points(points) if points is not None else None)
@@ -132,7 +132,7 @@ class _Backend:
     """The requested backend, closed on the way out."""
 
     def __init__(self, name, scheduler):
-        from .backends import get_backend
+        from tolalloc.analysis.backends import get_backend
 
         self.backend = get_backend(name, scheduler)
 
@@ -160,7 +160,7 @@ def simulate(
     as_json: JsonOpt = False,
 ):
     """Monte Carlo: draw machines within their bands, report yield against the budget."""
-    from .montecarlo import simulate as run
+    from tolalloc.analysis.montecarlo import simulate as run
 
     n = parse_samples(samples)
     s = load_study(study)
@@ -222,8 +222,8 @@ def sobol(
     as_json: JsonOpt = False,
 ):
     """Sobol indices (SALib): which error sources drive the image error over their bands."""
-    from .ranking import check_power_of_two
-    from .ranking import sobol as run
+    from tolalloc.analysis.ranking import check_power_of_two
+    from tolalloc.analysis.ranking import sobol as run
 
     check_power_of_two(samples)
     s = load_study(study)
@@ -266,13 +266,13 @@ def validate(
     as_json: JsonOpt = False,
 ):
     """Sensitivities measured on a machine (paper eq. 19) against the model's."""
-    from .validation import read_measurements
-    from .validation import validate as run
+    from tolalloc.analysis.validation import read_measurements
+    from tolalloc.analysis.validation import validate as run
 
     s = load_study(study)
     df = run(s, read_measurements(s, measurements), threshold, str(measurements))
     if as_json:
-        from .jsonable import clean, records
+        from tolalloc.jsonable import clean, records
 
         worst = df.deviation_pct.abs().max()
         emit_json(
@@ -359,14 +359,14 @@ def allocate(
     as_json: JsonOpt = False,
 ):
     """Cheapest tolerances that meet the pixel budget, verified by Monte Carlo."""
-    from . import allocation as al
+    from tolalloc.analysis import allocation as al
 
     _check_allocate_options(budget_x, budget_y, yield_target, method, samples, out_file)
     s = load_study(study)
     if sweep is not None:
         df = al.sweep(s, *parse_sweep(sweep), method=method)
         if as_json:
-            from .jsonable import records
+            from tolalloc.jsonable import records
 
             emit_json(
                 {"method": df.attrs["method"], "solve_s": df.attrs["solve_s"], "sweep": records(df)}
@@ -379,7 +379,7 @@ def allocate(
             s, budget_x, budget_y, yield_target, method, samples, seed, True, backend=where
         )
     if out_file is not None:
-        from .revisions import write_revision
+        from tolalloc.study.revisions import write_revision
 
         write_revision(result, out_file)
     if as_json:
@@ -465,11 +465,11 @@ def diff(
     as_json: JsonOpt = False,
 ):
     """What changed between two revisions of a study, source by source."""
-    from .revisions import diff as run
+    from tolalloc.study.revisions import diff as run
 
     df = run(load_study(old), load_study(new))
     if as_json:
-        from .jsonable import clean, records
+        from tolalloc.jsonable import clean, records
 
         emit_json({k: clean(v) for k, v in df.attrs.items()} | {"sources": records(df)})
         return
@@ -504,9 +504,9 @@ def review(
     """The design review: every analysis of the study in one self-contained HTML report."""
     import time
 
-    from .files import write_atomic
-    from .ranking import check_power_of_two
-    from .review import STEPS, run_review
+    from tolalloc.analysis.ranking import check_power_of_two
+    from tolalloc.files import write_atomic
+    from tolalloc.report.review import STEPS, run_review
 
     if samples is not None and samples <= 0:
         raise TolallocError(

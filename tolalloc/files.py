@@ -8,7 +8,7 @@ import os
 import tempfile
 from pathlib import Path
 
-from .errors import TolallocError
+from tolalloc.errors import TolallocError
 
 
 def write_atomic(path, data: str | bytes, overwrite: bool) -> Path:

@@ -23,11 +23,11 @@ import cvxpy as cp
 import numpy as np
 import pandas as pd
 
-from .errors import TolallocError
-from .montecarlo import simulate
-from .sampling import standard_deviation
-from .sensitivity import jacobian_px
-from .study import SERIES, Budget
+from tolalloc.analysis.montecarlo import simulate
+from tolalloc.analysis.sampling import standard_deviation
+from tolalloc.analysis.sensitivity import jacobian_px
+from tolalloc.errors import TolallocError
+from tolalloc.study.loader import SERIES, Budget
 
 SOLVER = cp.CLARABEL
 #: Clarabel's default duality gap (1e-8) leaves ~1e-5 relative in the bands;

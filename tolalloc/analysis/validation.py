@@ -13,8 +13,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from .csvio import read_csv_text, to_numbers
-from .errors import TolallocError
+from tolalloc.errors import TolallocError
+from tolalloc.study.csvio import read_csv_text, to_numbers
 
 THRESHOLD_PCT = 5.0
 _COLUMNS = ("source", "value", "x_mm", "y_mm", "x_px", "y_px")

@@ -13,11 +13,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .backends import LocalBackend
-from .errors import TolallocError
-from .progress import progress
-from .sampling import InputSpace, space_for
-from .streaming import HIST_BINS, Moments, histogram
+from tolalloc.analysis.backends import LocalBackend
+from tolalloc.analysis.sampling import InputSpace, space_for
+from tolalloc.analysis.streaming import HIST_BINS, Moments, histogram
+from tolalloc.errors import TolallocError
+from tolalloc.progress import progress
 
 BLOCK_SIZE = 2048
 AUTO = {
@@ -144,7 +144,7 @@ def simulate(study, samples=10_000, seed: int = 0, show_progress=False, workers=
     -------
     SimulationResult
     """
-    from .results import SimulationResult
+    from tolalloc.analysis.results import SimulationResult
 
     backend = LocalBackend(workers) if backend is None else backend
     if space_for(study).dimension == 0:
@@ -158,7 +158,7 @@ def simulate(study, samples=10_000, seed: int = 0, show_progress=False, workers=
 
 
 def _simulate_auto(study, seed, show_progress, backend):
-    from .results import SimulationResult
+    from tolalloc.analysis.results import SimulationResult
 
     stats = run_blocks(study, seed, 0, block_sizes(AUTO["start"]), show_progress, backend=backend)
     result = SimulationResult(study, seed, stats, auto=True)

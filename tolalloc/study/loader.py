@@ -17,13 +17,13 @@ from pathlib import Path
 
 import numpy as np
 
-from . import units as u
-from ._reader import Reader
-from .camera import LineScanCamera
-from .chain import Chain, Joint
-from .errors import TolallocError
-from .model import ErrorModel
-from .tolerances import Tolerance, parse_cost_defaults, parse_tolerances
+from tolalloc.errors import TolallocError
+from tolalloc.model.camera import LineScanCamera
+from tolalloc.model.chain import Chain, Joint
+from tolalloc.model.error_model import ErrorModel
+from tolalloc.study import units as u
+from tolalloc.study.reader import Reader
+from tolalloc.study.tolerances import Tolerance, parse_cost_defaults, parse_tolerances
 
 _TOP = (
     "study",

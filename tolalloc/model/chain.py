@@ -4,7 +4,7 @@ and one to the camera, with exactly one prismatic joint (the guide rail).
 A fixed joint ``j`` contributes ``Trans(offset_j) @ E_j`` to its branch; the rail
 contributes ``Trans(offset) @ Trans(q * x) @ E_rail`` where ``q`` is the rail
 position in mm. Each joint carries six error sources (see
-:mod:`tolalloc.transforms` for the error transform's convention). Nominal joints
+:mod:`tolalloc.model.transforms` for the error transform's convention). Nominal joints
 are pure offsets, so the nominal camera and object frames are parallel.
 """
 
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .transforms import AXES, COMPONENTS, error_transform, invert, translation
+from tolalloc.model.transforms import AXES, COMPONENTS, error_transform, invert, translation
 
 RAIL_AXIS = np.array([1.0, 0.0, 0.0])
 

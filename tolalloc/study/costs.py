@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ._reader import Reader
+from tolalloc.study.reader import Reader
 
 MODELS = ("reciprocal", "spotts", "sutherland", "exponential")
 DEFAULT = {"model": "reciprocal", "A": 0.0, "B": 1.0, "k": 1.0, "m": 0.1, "weight": 1.0}

@@ -3,7 +3,7 @@
 ``run_review`` runs the first-order sensitivities, the Monte Carlo yield, the
 Sobol ranking, the allocation (when the study's ``[allocation]`` is enabled)
 and, when the study has a parent revision, the diff against it. The result
-renders to one self-contained HTML report (:mod:`tolalloc.report`).
+renders to one self-contained HTML report (:mod:`tolalloc.report.html`).
 """
 
 from __future__ import annotations
@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .errors import TolallocError
-from .sampling import standard_deviation
-from .sensitivity import jacobian_px, sensitivity_table
+from tolalloc.analysis.sampling import standard_deviation
+from tolalloc.analysis.sensitivity import jacobian_px, sensitivity_table
+from tolalloc.errors import TolallocError
 
 DEFAULTS = {"samples": 50_000, "sobol_samples": 1024, "sweep_points": 12}
 STEPS = ("sensitivity", "Monte Carlo", "Sobol", "allocation", "revision diff")
@@ -122,16 +122,16 @@ class Review:
         return out
 
     def to_html(self) -> str:
-        from .report import render
+        from tolalloc.report.html import render
 
         return render(self)
 
 
 def run_review(study, samples=None, sobol_samples=None, seed=0, step=None) -> Review:
     """Run every analysis of ``study``; ``step(name)`` is called as each begins."""
-    from .allocation import InfeasibleBudget, allocate, sweep
-    from .montecarlo import simulate
-    from .ranking import sobol
+    from tolalloc.analysis.allocation import InfeasibleBudget, allocate, sweep
+    from tolalloc.analysis.montecarlo import simulate
+    from tolalloc.analysis.ranking import sobol
 
     samples = samples or DEFAULTS["samples"]
     sobol_samples = sobol_samples or DEFAULTS["sobol_samples"]
@@ -162,8 +162,8 @@ def run_review(study, samples=None, sobol_samples=None, seed=0, step=None) -> Re
 
 
 def _diff(review):
-    from .revisions import diff
-    from .study import load_study
+    from tolalloc.study.loader import load_study
+    from tolalloc.study.revisions import diff
 
     try:
         review.parent = load_study(review.study.parent_path)

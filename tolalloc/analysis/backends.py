@@ -11,7 +11,7 @@ import collections
 import os
 from concurrent.futures import ThreadPoolExecutor
 
-from .errors import TolallocError
+from tolalloc.errors import TolallocError
 
 BACKENDS = ("local", "dask")
 

@@ -26,7 +26,7 @@ from ``band``. A table must cover the rail's whole ``travel_mm``.
 For allocation, an entry may also ``lock = true`` its band (a bought-in part,
 a settled drawing), bound it with ``min`` and ``max`` (half-widths, drawing
 units: the tightest the process holds, the loosest worth having) and give its
-own ``cost = { model = "spotts", B = 40 }`` (see :mod:`tolalloc.costs`).
+own ``cost = { model = "spotts", B = 40 }`` (see :mod:`tolalloc.study.costs`).
 
 A source the table does not name is exactly zero.
 """
@@ -38,10 +38,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ._reader import Reader
-from .costs import CostModel, parse_cost
-from .csvio import read_numeric_csv
-from .errors import TolallocError
+from tolalloc.errors import TolallocError
+from tolalloc.study.costs import CostModel, parse_cost
+from tolalloc.study.csvio import read_numeric_csv
+from tolalloc.study.reader import Reader
 
 DISTRIBUTIONS = ("normal", "uniform", "triangular", "truncnormal")
 PROFILES = ("constant", "polynomial", "periodic", "table")

@@ -1,6 +1,6 @@
 """The HTML design-review report: one self-contained file (styles and script
-inline, figures as inline SVG), rendered from a :class:`~tolalloc.review.Review`
-with the Jinja2 templates in ``tolalloc/templates``."""
+inline, figures as inline SVG), rendered from a :class:`~tolalloc.report.review.Review`
+with the Jinja2 templates in ``tolalloc/report/templates``."""
 
 from __future__ import annotations
 
@@ -14,11 +14,11 @@ import matplotlib
 import numpy as np
 import scipy
 
-from . import plots
-from .version import __version__
+from tolalloc.report import plots
+from tolalloc.version import __version__
 
 _ENV = jinja2.Environment(
-    loader=jinja2.PackageLoader("tolalloc", "templates"),
+    loader=jinja2.PackageLoader("tolalloc.report", "templates"),
     autoescape=jinja2.select_autoescape(["html", "j2"]),
     trim_blocks=True,
     lstrip_blocks=True,

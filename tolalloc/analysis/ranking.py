@@ -1,7 +1,7 @@
 """Global sensitivity: Sobol indices over the tolerance bands, with SALib.
 
 SALib's Sobol sampler gives points in the unit hypercube; they go through the
-same :class:`~tolalloc.sampling.InputSpace` as the Monte Carlo draws, so the
+same :class:`~tolalloc.analysis.sampling.InputSpace` as the Monte Carlo draws, so the
 model sees exactly the study's distributions and rail profiles. A profile's
 several random coefficients form one SALib group named after its source.
 """
@@ -16,11 +16,11 @@ import pandas as pd
 from SALib.analyze import sobol as salib_analyze
 from SALib.sample import sobol as salib_sample
 
-from .backends import LocalBackend
-from .errors import TolallocError
-from .jsonable import records
-from .montecarlo import BLOCK_SIZE, pixel_errors
-from .sampling import InputSpace, space_for
+from tolalloc.analysis.backends import LocalBackend
+from tolalloc.analysis.montecarlo import BLOCK_SIZE, pixel_errors
+from tolalloc.analysis.sampling import InputSpace, space_for
+from tolalloc.errors import TolallocError
+from tolalloc.jsonable import records
 
 OUTPUTS = {
     "x": "worst |x error| over the field, px",
@@ -254,6 +254,6 @@ class SobolResult:
         return out
 
     def plot(self, top=12):
-        from .plots import plot_sobol
+        from tolalloc.report.plots import plot_sobol
 
         return plot_sobol(self, top)

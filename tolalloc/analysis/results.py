@@ -7,8 +7,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from .stacks import stacks
-from .streaming import quantile
+from tolalloc.analysis.stacks import stacks
+from tolalloc.analysis.streaming import quantile
 
 QUANTILES = {"p50": 0.50, "p95": 0.95, "p99": 0.99, "p99_73": 0.9973}
 CONFIDENCE = 0.95
@@ -127,6 +127,6 @@ class SimulationResult:
 
     def plot(self):
         """Histograms of the worst error per direction and the distortion field."""
-        from .plots import plot_simulation
+        from tolalloc.report.plots import plot_simulation
 
         return plot_simulation(self)

@@ -86,7 +86,7 @@ class RailProfiles:
         return out
 
     def packed(self):
-        """The parts as flat arrays for :func:`tolalloc.kernels.profile_image_error`."""
+        """The parts as flat arrays for :func:`tolalloc.model.kernels.profile_image_error`."""
         kinds, comps, starts, lens, scal, tstart, tlen = [], [], [], [], [], [], []
         columns, tx, ty = [], [], []
         for kind, component, data in self.parts:

@@ -1,7 +1,7 @@
 """The exact model's hot path as one fused numba kernel.
 
 For every machine: compose the chain's transforms (the same convention as
-:mod:`tolalloc.transforms` and :meth:`tolalloc.chain.Chain.object2camera_affine`),
+:mod:`tolalloc.model.transforms` and :meth:`tolalloc.model.chain.Chain.object2camera_affine`),
 then for every field point solve the view-plane crossing in closed form and
 project. Parallel over machines; each machine's numbers are computed the same
 way whatever the batch, so results never depend on chunking or threads.
@@ -98,7 +98,7 @@ def _split(e, offsets, n_object, rail, w):
     With rail errors ``E`` (zero in ``e``, so only the frames): object rides,
     ``p_camera = A @ (q x + E @ B @ p)``; camera rides,
     ``p_camera = A @ E^-1 @ (B @ p - q x)``, with ``A = w[6]``, ``B = w[7]``
-    (see :meth:`tolalloc.chain.Chain.rail_split`). ``w`` is (8, 3, 4) scratch.
+    (see :meth:`tolalloc.model.chain.Chain.rail_split`). ``w`` is (8, 3, 4) scratch.
     """
     J = offsets.shape[0] - 1
     op, oq, cp_, cq, E, tmp, A, B = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
@@ -198,7 +198,7 @@ def _rotate(c, s, x, y, z, inverse):
 def _rail_values(i, q, const, profile, out):
     """The rail's six errors of machine ``i`` at rail position ``q`` into ``out``.
 
-    ``profile`` is :meth:`tolalloc.profiles.RailProfiles.packed` with the
+    ``profile`` is :meth:`tolalloc.model.profiles.RailProfiles.packed` with the
     travel's ``s = sa q + sb`` map appended.
     """
     kinds, comps, cstart, clen, scal, coef, tx, ty, tstart, tlen, sa, sb = profile
@@ -238,10 +238,10 @@ def profile_image_error(
 ):
     """Exact image error with rail errors that vary along the travel.
 
-    The same algorithm as :meth:`tolalloc.model.ErrorModel._camera_points_along_rail`
+    The same algorithm as :meth:`tolalloc.model.error_model.ErrorModel._camera_points_along_rail`
     (a Newton step with the profile-free slope, then guarded secant steps), one
     machine and point at a time. ``errors`` has zeros at the rail's six entries;
-    ``const`` and the packed parts (:meth:`tolalloc.profiles.RailProfiles.packed`)
+    ``const`` and the packed parts (:meth:`tolalloc.model.profiles.RailProfiles.packed`)
     give the rail's errors.
     """
     n, m = errors.shape[0], px.shape[0]

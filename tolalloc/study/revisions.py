@@ -11,8 +11,8 @@ from pathlib import Path
 import pandas as pd
 import tomlkit
 
-from .files import write_atomic
-from .version import __version__
+from tolalloc.files import write_atomic
+from tolalloc.version import __version__
 
 
 def next_revision(rev: str) -> str:

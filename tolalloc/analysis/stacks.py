@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .sampling import standard_deviation
-from .sensitivity import jacobian_px
+from tolalloc.analysis.sampling import standard_deviation
+from tolalloc.analysis.sensitivity import jacobian_px
 
 BENDER = 1.5
 

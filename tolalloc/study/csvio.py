@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .errors import TolallocError
+from tolalloc.errors import TolallocError
 
 
 def read_csv_text(path, allowed, required=()) -> pd.DataFrame:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from .csvio import read_numeric_csv
+from tolalloc.study.csvio import read_numeric_csv
 
 
 def evaluate(study, errors: pd.DataFrame, points=None) -> pd.DataFrame:

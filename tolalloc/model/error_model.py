@@ -1,6 +1,6 @@
 """The error model: error vectors to image errors, exactly and to first order.
 
-Exact: full transforms (:mod:`tolalloc.chain`), the rail position where each
+Exact: full transforms (:mod:`tolalloc.model.chain`), the rail position where each
 object point crosses the camera's view plane, and the distorted projection.
 First order: the analytic Jacobian at zero error, built from the joints'
 generators rather than by differencing the exact model.
@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from .camera import LineScanCamera
-from .chain import Chain
-from .profiles import RailProfiles
-from .transforms import generator_action, invert, rotate_xyz
+from tolalloc.model.camera import LineScanCamera
+from tolalloc.model.chain import Chain
+from tolalloc.model.profiles import RailProfiles
+from tolalloc.model.transforms import generator_action, invert, rotate_xyz
 
 #: Steps of the crossing solve once rail errors vary with rail position: one
 #: Newton step with the profile-free slope, then secant steps, which converge
@@ -62,7 +62,7 @@ class ErrorModel:
             Rail running errors that vary along the travel: ``rail(q, constant)``
             maps rail positions (n, m) and constants (n, 6) to the rail's six
             errors in mm and rad, a list of arrays broadcastable to (n, m), as
-            :class:`~tolalloc.profiles.RailProfiles` does; they add to the
+            :class:`~tolalloc.model.profiles.RailProfiles` does; they add to the
             rail's entries of ``errors``.
 
         Returns
@@ -142,7 +142,7 @@ class ErrorModel:
         )
 
     def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal):
-        from . import kernels
+        from tolalloc.model import kernels
 
         errors = np.array(errors, dtype=float, ndmin=2)
         cols = self._rail_columns
@@ -153,7 +153,7 @@ class ErrorModel:
         return kernels.profile_image_error(errors, *args, constant, profile, NEWTON_STEPS)
 
     def _kernel(self, errors, points, x_ideal, y_ideal):
-        from . import kernels
+        from tolalloc.model import kernels
 
         errors = np.ascontiguousarray(np.atleast_2d(errors), dtype=float)
         return kernels.image_error(errors, *self._kernel_arguments(points, x_ideal, y_ideal))
@@ -172,7 +172,7 @@ class ErrorModel:
         """Exact image error ``(err_x_mm, err_y_mm)``, each (n, m); paper eq. (12).
 
         See :meth:`camera_points` for the arguments. Errors constant along the
-        rail take the fused kernel of :mod:`tolalloc.kernels`.
+        rail take the fused kernel of :mod:`tolalloc.model.kernels`.
         """
         x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
         if rail is None:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.figure import Figure
 
-from .streaming import bin_edges
+from tolalloc.analysis.streaming import bin_edges
 
 
 def _coarse_histogram(counts, top, bins=60):

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from .errors import TolallocError
+from tolalloc.errors import TolallocError
 
 _MISSING = object()
 

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import stats
 
-from .profiles import RailProfiles, scaled_legendre
-from .tolerances import Tolerance
+from tolalloc.model.profiles import RailProfiles, scaled_legendre
+from tolalloc.study.tolerances import Tolerance
 
 
 def frozen_distribution(tol: Tolerance):
