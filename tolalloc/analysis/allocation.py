@@ -26,7 +26,7 @@ import pandas as pd
 from tolalloc.analysis.montecarlo import simulate
 from tolalloc.analysis.sampling import standard_deviation
 from tolalloc.analysis.sensitivity import jacobian_px
-from tolalloc.errors import TolallocError
+from tolalloc.errors import InfeasibleBudget, TolallocError
 from tolalloc.study.loader import SERIES, Budget
 
 SOLVER = cp.CLARABEL
@@ -36,10 +36,6 @@ SOLVER = cp.CLARABEL
 #: ("inaccurate"); DPP's reuse of the compiled problem does not need them.
 SOLVER_OPTIONS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "warm_start": False}
 BISECTION = {"max_halvings": 8, "rtol": 0.02, "max_steps": 8}
-
-
-class InfeasibleBudget(TolallocError):
-    """No allocation within the bounds meets the budget; the message says why."""
 
 
 @dataclass

@@ -4,20 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from tolalloc.analysis.sampling import standard_deviation
+from tolalloc.analysis.moments import source_bands
 from tolalloc.analysis.sensitivity import jacobian_px
 
 BENDER = 1.5
 
-
-def source_bands(study):
-    """Per source: mean, half-band and standard deviation, drawing units, shape (S,) each."""
-    mean, half, sigma = (np.zeros(len(study.sources)) for _ in range(3))
-    for i, name in enumerate(study.sources):
-        tol = study.tolerances.get(name)
-        if tol is not None:
-            mean[i], half[i], sigma[i] = tol.mean, tol.half_width, standard_deviation(tol)
-    return mean, half, sigma
 
 
 def stacks(study, points=None):
