@@ -1,20 +1,173 @@
-"""Writing outputs atomically: a temporary file in the target's folder, then a
-rename (replace) or a hard link (never overwrite), so that an interrupted run
-never leaves a half-written file."""
+"""Writing outputs atomically and safely.
+
+A temporary file in the target's folder, then a rename (replace) or a hard link
+(never overwrite), so that an interrupted run never leaves a half-written file.
+Writers of one target take a lock file beside it (``.NAME.lock``), so that two
+runs writing the same report at once are serialised, and a temporary file of
+ours found while holding the lock can only be a leftover of a killed run: it is
+removed. :func:`check_output_path` checks a target before any computation, and
+:func:`snapshot` lets a long run notice that another run replaced its output
+meanwhile.
+"""
 
 from __future__ import annotations
 
+import fcntl
 import os
 import tempfile
+from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 
-from tolalloc.errors import TolallocError
+from tolalloc.errors import ParameterError, TolallocError
 
 
-def write_atomic(path, data: str | bytes, overwrite: bool) -> Path:
+@dataclass(frozen=True)
+class Snapshot:
+    """What a target looked like: ``None`` fields when it did not exist."""
+
+    inode: int | None
+    mtime_ns: int | None
+
+
+@dataclass(frozen=True)
+class Written:
+    """The outcome of :func:`write_atomic`.
+
+    Attributes
+    ----------
+    path : Path
+        The file written.
+    replaced_other_run : bool
+        True when the target was changed by someone else between the caller's
+        :func:`snapshot` and this write (the other run's output was replaced).
+    """
+
+    path: Path
+    replaced_other_run: bool = False
+
+
+def snapshot(path: str | os.PathLike) -> Snapshot:
+    """The target's identity now (inode and modification time), for :func:`write_atomic`."""
+    try:
+        st = os.stat(path)
+    except OSError:
+        return Snapshot(None, None)
+    return Snapshot(st.st_ino, st.st_mtime_ns)
+
+
+def _name_max(folder: Path) -> int:
+    probe = folder
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    try:
+        return os.pathconf(probe, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        return 255
+
+
+def check_output_path(path: str | os.PathLike, overwrite: bool, parameter: str = "path") -> Path:
+    """Check that ``path`` can be written, before any computation.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The output file.
+    overwrite : bool
+        Whether an existing file may be replaced.
+    parameter : str
+        The parameter's name, for the error.
+
+    Returns
+    -------
+    Path
+        ``path`` as a Path.
+
+    Raises
+    ------
+    ParameterError
+        The path is a folder, names a hidden or special file (``.``, ``..``),
+        is too long for the file system, exists when it may not, or its folder
+        cannot be created or written.
+    """
+    path = Path(path)
+    name = path.name
+    if name in ("", ".", ".."):
+        raise ParameterError(parameter, f"{str(path)!r} is a folder; give a file name")
+    # The temporary file's name is longer than the target's: prefix '.', suffix '.XXXXXXXX.tmp'.
+    limit = _name_max(path.parent) - len(".") - len(".XXXXXXXX.tmp")
+    if len(os.fsencode(name)) > limit:
+        raise ParameterError(
+            parameter, f"file name is {len(os.fsencode(name))} bytes; at most {limit} fit here"
+        )
+    if path.is_dir():
+        raise ParameterError(parameter, f"{str(path)!r} is a folder; give a file name")
+    if name.startswith("."):
+        raise ParameterError(parameter, f"{name!r} would be a hidden file; give a plain name")
+    if not overwrite and path.exists():
+        raise ParameterError(
+            parameter, f"{str(path)!r} exists already; it is never overwritten (choose another)"
+        )
+    folder = path.parent
+    while not folder.exists() and folder != folder.parent:
+        folder = folder.parent
+    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+        raise ParameterError(parameter, f"cannot write in the folder {str(folder)!r}")
+    return path
+
+
+@contextmanager
+def _locked(path: Path):
+    lock = path.parent / f".{path.name}.lock"
+    fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # a second writer waits here
+        yield
+    finally:
+        os.close(fd)
+
+
+def _remove_stale(path: Path) -> None:
+    """Remove our own temporary files of ``path``: with the lock held, none is in use."""
+    for tmp in path.parent.glob(f".{path.name}.*.tmp"):
+        try:
+            tmp.unlink()
+        except OSError:
+            pass
+
+
+def write_atomic(path: str | os.PathLike, data: str | bytes, overwrite: bool) -> Path:
     """Write ``data`` to ``path`` in one step; refuse an existing file unless ``overwrite``.
 
-    The folder is created if missing.
+    The folder is created if missing; see :func:`write_output` for the parameters.
+    """
+    return write_output(path, data, overwrite).path
+
+
+def write_output(
+    path: str | os.PathLike,
+    data: str | bytes,
+    overwrite: bool,
+    previous: Snapshot | None = None,
+) -> Written:
+    """Write ``data`` to ``path`` in one step, under the target's lock.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The target file; its folder is created if missing.
+    data : str or bytes
+        The whole content.
+    overwrite : bool
+        Replace an existing file (atomically) instead of refusing it.
+    previous : Snapshot, optional
+        The target as the caller saw it when it started; if it has changed
+        since, the result's ``replaced_other_run`` is True.
+
+    Returns
+    -------
+    Written
+        The path and whether another run's output was replaced.
     """
     path = Path(path)
     if not overwrite and path.exists():
@@ -27,6 +180,17 @@ def write_atomic(path, data: str | bytes, overwrite: bool) -> Path:
         raise TolallocError(
             f"cannot create the folder ({exc.strerror})", str(path.parent)
         ) from None
+    try:
+        with _locked(path):
+            _remove_stale(path)
+            replaced = previous is not None and snapshot(path) != previous
+            _write_locked(path, data, overwrite)
+    except OSError as exc:
+        raise TolallocError(f"cannot write ({exc.strerror})", str(path)) from None
+    return Written(path, replaced)
+
+
+def _write_locked(path: Path, data: str | bytes, overwrite: bool) -> None:
     mode = "wb" if isinstance(data, bytes) else "w"
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     umask = os.umask(0)
@@ -43,9 +207,6 @@ def write_atomic(path, data: str | bytes, overwrite: bool) -> Path:
             os.link(tmp, path)  # fails if path appeared meanwhile: no clobbering
     except FileExistsError:
         raise TolallocError("exists already; it is never overwritten", str(path)) from None
-    except OSError as exc:
-        raise TolallocError(f"cannot write ({exc.strerror})", str(path)) from None
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return path

@@ -16,8 +16,26 @@ def _coarse_histogram(counts, top, bins=60):
     return out, lin
 
 
+def _plain_log_ticks(axis):
+    """Log-axis tick labels as plain numbers (0.5, 4, 20), not 4x10^0."""
+    from matplotlib.ticker import FuncFormatter, LogLocator
+
+    plain = FuncFormatter(lambda v, _: f"{v:.3g}")
+    axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    axis.set_major_formatter(plain)
+    axis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
+
+
+def _round_reference(value: float) -> float:
+    """A round arrow length (1, 2 or 5 times a power of ten) near ``value``."""
+    if not value > 0:
+        return 1.0
+    power = 10.0 ** np.floor(np.log10(value))
+    return float(min((1.0, 2.0, 5.0, 10.0), key=lambda m: abs(m * power - value)) * power)
+
+
 def plot_simulation(result) -> Figure:
-    fig = Figure(figsize=(11, 7.5), layout="constrained")
+    fig = Figure(figsize=(8.5, 6.6), layout="constrained")
     axes = fig.subplots(2, 2)
     for i, d in enumerate("xy"):
         ax = axes[0, i]
@@ -42,16 +60,20 @@ def _field_map(fig, ax, result, i, d):
     sc = ax.scatter(P[:, 0], P[:, 1], c=result.std_px[:, i], cmap="viridis", s=60, marker="s")
     mean = result.mean_px[:, i]
     if np.ptp(mean) > 0 or abs(mean).max() > 0:
-        ax.quiver(
+        arrows = ax.quiver(
             P[:, 0],
             P[:, 1],
             mean if d == "x" else 0 * mean,
             mean if d == "y" else 0 * mean,
             color="w",
+            edgecolor="k",
+            linewidth=0.4,
             angles="xy",
-            alpha=0.8,
+            alpha=0.9,
         )
-    fig.colorbar(sc, ax=ax, label=f"std of {d} error [px]")
+        ref = _round_reference(np.abs(mean).max())
+        ax.quiverkey(arrows, 0.80, 1.04, ref, f"mean {ref:g} px", labelpos="E", color="k")
+    fig.colorbar(sc, ax=ax, label=f"std of {d} error [px]", shrink=0.85, aspect=25)
     ax.set_xlabel("object x [mm]")
     ax.set_ylabel("object y [mm]")
     ax.set_aspect("equal")
@@ -62,7 +84,7 @@ def plot_sobol(result, top=12) -> Figure:
     """Bars of S1 and ST with their confidence intervals, the top sources per output."""
     df = result.to_pandas()
     outputs = result.outputs
-    fig = Figure(figsize=(4.2 * len(outputs), 0.35 * top + 1.8), layout="constrained")
+    fig = Figure(figsize=(2.9 * len(outputs), 0.3 * top + 1.6), layout="constrained")
     axes = np.atleast_1d(fig.subplots(1, len(outputs), sharex=True))
     for ax, out in zip(axes, outputs, strict=True):
         part = df[df.output == out].head(top)[::-1]
@@ -83,7 +105,7 @@ def plot_sobol(result, top=12) -> Figure:
 
 def plot_shares(table) -> Figure:
     """The paper's Fig. 5: each source's max |sensitivity| as a share of its group."""
-    fig = Figure(figsize=(11, 4.2), layout="constrained")
+    fig = Figure(figsize=(8.5, 3.8), layout="constrained")
     axes = fig.subplots(1, 2)
     for ax, d in zip(axes, "xy", strict=True):
         part = table[(table.direction == d) & (table.share_pct > 0)]
@@ -107,23 +129,27 @@ def plot_sweep(df, budget_px=None, chosen=None) -> Figure:
     if chosen is not None:
         ax.plot([chosen[0]], [chosen[1]], "k*", ms=12, label="proposed (verified, rounded)")
     ax.set_xlabel("pixel budget, x and y [px]")
-    ax.set_ylabel("relative cost")
+    ax.set_ylabel("cost [study cost units]")
     ax.set_yscale("log")
+    _plain_log_ticks(ax.yaxis)
     ax.legend(frameon=False)
     return fig
 
 
 def plot_bands(df) -> Figure:
     """Proposed over current band per source (log scale): what tightens, what loosens."""
-    fig = Figure(figsize=(11, 3.6), layout="constrained")
+    fig = Figure(figsize=(8.5, 3.4), layout="constrained")
     ax = fig.subplots()
     ratio = df.proposed_band / df.current_band
     colours = [
         "0.6" if lk else ("C3" if r < 1 else "C2") for lk, r in zip(df.locked, ratio, strict=True)
     ]
-    ax.bar(np.arange(len(df)), ratio, color=colours)
+    # From 1, not from the axis' bottom: on a log axis the biggest tightening
+    # would otherwise be the shortest bar.
+    ax.bar(np.arange(len(df)), ratio - 1.0, bottom=1.0, color=colours)
     ax.axhline(1.0, color="k", lw=0.8)
     ax.set_yscale("log")
+    _plain_log_ticks(ax.yaxis)
     ax.set_xticks(np.arange(len(df)), df.name, rotation=70, fontsize=8)
     ax.set_ylabel("proposed / current band")
     ax.set_title("red: tighten, green: may loosen, grey: locked")
