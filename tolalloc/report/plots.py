@@ -154,3 +154,25 @@ def plot_bands(df) -> Figure:
     ax.set_ylabel("proposed / current band")
     ax.set_title("red: tighten, green: may loosen, grey: locked")
     return fig
+
+
+def plot_band_yield(df, yield_target=None) -> Figure:
+    """Yield against each source's band (as a factor of the drawing's), one line a source."""
+    fig = Figure(figsize=(6.5, 3.8), layout="constrained")
+    ax = fig.subplots()
+    for name, part in df.groupby("name", sort=False):
+        current = part.band.iloc[0] / part.factor.iloc[0]
+        unit = part.unit.iloc[0]
+        ax.plot(
+            part.factor, 100 * part["yield"], "o-", ms=4, label=f"{name} (+-{current:g} {unit})"
+        )
+        ax.fill_between(part.factor, 100 * part.yield_low, 100 * part.yield_high, alpha=0.15, lw=0)
+    if yield_target is not None:
+        ax.axhline(100 * yield_target, color="crimson", lw=1.2, label="target")
+    ax.axvline(1.0, color="k", lw=0.8, ls=":")
+    ax.set_xscale("log")
+    _plain_log_ticks(ax.xaxis)
+    ax.set_xlabel("band / drawing's band (others as drawn)")
+    ax.set_ylabel("yield [%]")
+    ax.legend(frameon=False, fontsize=8)
+    return fig
