@@ -58,3 +58,21 @@ def with_tolerances(paper_text, write_study):
         return tolalloc.load_study(write_study(text + "[tolerances]\n" + body, name))
 
     return make
+
+
+@pytest.fixture
+def at_points(paper_text, write_study):
+    """A copy of the paper study with ``[tolerances]`` replaced by ``body`` and its
+    field by the listed points ``[[x_mm, y_mm], ...]``."""
+    import re
+
+    import tolalloc
+
+    def make(body, points=((0.0, 0.0),), name="points.toml"):
+        field = "[field]\npoints = [" + ", ".join(f"[{x}, {y}]" for x, y in points) + "]\n"
+        text, count = re.subn(r"\[field\].*?(?=\n\[)", field, paper_text, count=1, flags=re.S)
+        assert count == 1
+        text = text.split("[tolerances]")[0] + "[tolerances]\n" + body
+        return tolalloc.load_study(write_study(text, name))
+
+    return make

@@ -9,6 +9,7 @@ import pytest
 import tolalloc
 from tolalloc.analysis.backends import DaskBackend, LocalBackend
 from tolalloc.analysis.montecarlo import BLOCK_SIZE, run_blocks
+from tolalloc.errors import TolallocError
 
 
 @pytest.fixture(scope="module")
@@ -72,4 +73,56 @@ def test_backend_options(cli, paper):
     r = cli("simulate", paper.path, "--samples", "100", "--backend", "spark")
     assert r.exit_code == 2 and "--backend" in r.output
     r = cli("simulate", paper.path, "--samples", "100", "--scheduler", "tcp://127.0.0.1:8786")
-    assert r.exit_code == 2 and "--backend dask" in r.output
+    assert r.exit_code == 2 and "--scheduler: " in r.output and "dask backend" in r.output
+
+
+# Faults: workers killed mid-run. A fresh cluster per test, so that a kill cannot
+# disturb the other tests; the nannies restart killed worker processes.
+
+
+@pytest.fixture
+def fault_backend():
+    pytest.importorskip("distributed")
+    try:
+        backend = DaskBackend(n_workers=2)
+        backend.client.wait_for_workers(2, timeout=60)
+    except Exception as exc:  # noqa: BLE001 - only a cluster that cannot start skips
+        pytest.skip(f"dask's LocalCluster cannot start here: {type(exc).__name__}: {exc}")
+    yield backend
+    backend.close()
+
+
+def _kill_workers(backend, count):
+    import os
+    import signal
+
+    pids = sorted(backend.client.run(os.getpid).values())
+    for pid in pids[:count]:
+        os.kill(pid, signal.SIGKILL)
+    return pids[:count]
+
+
+@pytest.mark.parametrize("count", [1, 2], ids=["one-worker", "all-workers"])
+def test_killed_workers_give_the_same_bits(paper, fault_backend, count):
+    sizes = [512] * 12
+    expected = run_blocks(paper, 8, 0, sizes, backend=LocalBackend(1))
+    killed = []
+
+    def kill_after_first_block(done, planned):
+        if not killed:
+            killed.extend(_kill_workers(fault_backend, count))
+
+    got = run_blocks(paper, 8, 0, sizes, kill_after_first_block, backend=fault_backend)
+    assert len(killed) == count
+    assert_same_stats(expected, got)
+
+
+def test_workers_lost_for_good_end_in_one_clear_error(paper, fault_backend):
+    import os
+
+    def always_dies(study, job):
+        os._exit(1)  # the worker process dies with every attempt
+
+    fault_backend.retries = 1
+    with pytest.raises(TolallocError, match="lost its workers|no workers left"):
+        list(fault_backend.map(always_dies, paper, [(k,) for k in range(4)]))

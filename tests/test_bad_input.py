@@ -43,7 +43,7 @@ CASES = {
         lambda t: re.sub(r"\[field\].*?ny = 11", "[field]\npoints = []", t, flags=re.S),
         "[field] points",
     ),
-    "empty_grid": (lambda t: edit(t, "nx = 11", "nx = 0"), "[field] nx"),
+    "empty_grid": (lambda t: edit(t, "ny = 11", "ny = 0"), "[field] ny"),
     "duplicate_joint": (lambda t: edit(t, 'name = "34"', 'name = "23"'), "duplicate joint name"),
     "no_prismatic": (
         lambda t: edit(t, 'type = "prismatic"\ntravel_mm = [-150.0, 150.0]', ""),
@@ -184,3 +184,175 @@ def test_no_tolerances_to_vary(cli, paper_text, write_study):
     )
     result = cli("simulate", path, "--samples", "100")
     assert result.exit_code == 2 and "no tolerances to vary" in result.output
+
+
+@pytest.mark.parametrize(
+    "entry, message",
+    [
+        ("{ band = 10, max = 8 }", "half-band 10 is above its own max = 8"),
+        ("{ band = [-1, 2], min = 2, max = 40 }", "half-band 1.5 is below its own min = 2"),
+    ],
+)
+def test_band_outside_its_own_bounds_loads_with_a_warning(paper_text, write_study, entry, message):
+    """A drawing outside its bounds is what a review is for: it loads, and says so."""
+    import tolalloc
+    from tolalloc.study.types import StudyWarning
+
+    path = write_study(re.sub(r"^delta12x = .*$", f"delta12x = {entry}", paper_text, flags=re.M))
+    with pytest.warns(StudyWarning) as caught:
+        study = tolalloc.load_study(path)
+    assert len(caught) == 1
+    text = str(caught[0].message)
+    assert str(path) in text and "[tolerances] delta12x" in text and message in text, text
+    assert study.tolerances["delta12x"].bound_warning == message
+
+
+def test_band_within_its_bounds_loads_quietly(paper_text, write_study):
+    import warnings
+
+    import tolalloc
+
+    line = "delta12x = { band = 10, min = 10, max = 10.5 }"
+    path = write_study(re.sub(r"^delta12x = .*$", line, paper_text, flags=re.M))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        study = tolalloc.load_study(path)
+    assert study.tolerances["delta12x"].bound_warning is None
+
+
+def test_study_problems_raise_study_errors(paper_text, write_study, tmp_path):
+    """Both the study file's and a rail table's problems are StudyErrors with a location."""
+    import tolalloc
+    from tolalloc.errors import StudyError
+
+    path = write_study(paper_text.replace("delta12x = 10", "delta12x = -10"))
+    with pytest.raises(StudyError) as info:
+        tolalloc.load_study(path)
+    assert info.value.path == str(path) and info.value.key == "[tolerances] delta12x.band"
+    (tmp_path / "short.csv").write_text("position_mm,value\n0,1\n")
+    line = 'eps23sy = { profile = "table", table = "short.csv" }'
+    path = write_study(re.sub(r"^eps23sy = .*$", line, paper_text, flags=re.M), "t.toml")
+    with pytest.raises(StudyError, match="short.csv.*at least two rows"):
+        tolalloc.load_study(path)
+
+
+@pytest.mark.parametrize(
+    "name, kind", [("delta12x", "linear"), ("delta23sz", "linear"), ("eps56y", "angular")]
+)
+def test_source_kind(paper, name, kind):
+    from tolalloc.study.units import source_kind
+
+    assert source_kind(name) == kind
+    assert paper.kinds[paper.sources.index(name)] == kind
+
+
+ENTRY_CASES = {
+    "band_of_three": ("{ band = [1, 2, 3] }", "delta12x.band", "got a list of 3"),
+    "band_text": ('{ band = ["a", 2] }', "delta12x.band[0]", "expected a number"),
+    "band_text_scalar": ('{ band = "ten" }', "delta12x.band", "expected a number"),
+    "lock_text": ('{ band = 10, lock = "yes" }', "delta12x.lock", "expected true or false"),
+    "min_negative": ("{ band = 10, min = -1 }", "delta12x min", "positive"),
+    "max_zero": ("{ band = 10, max = 0 }", "delta12x max", "positive"),
+    "min_not_below_max": ("{ band = 10, min = 5, max = 5 }", "delta12x.min", "min < max"),
+    "value_and_lock": ("{ value = 3, lock = true }", "[tolerances] delta12x", "needs a band"),
+    "value_and_band": ("{ value = 3, band = 2 }", "[tolerances] delta12x", "fixed 'value'"),
+    "cost_model": ('{ band = 10, cost = { model = "cubic" } }', "delta12x.cost", "cubic"),
+    "no_band": ('{ distribution = "uniform" }', "delta12x.band", "missing required key"),
+    "shift_text": ('{ band = 10, shift = "x" }', "delta12x shift", "expected a number"),
+    "shift_at_upper": ("{ band = 10, shift = 10 }", "delta12x.shift", "outside [-10, 10]"),
+    "shift_at_lower": ("{ band = 10, shift_fraction = -1 }", "delta12x.shift", "outside"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(ENTRY_CASES))
+def test_malformed_entry_names_its_key(case, paper_text, write_study):
+    import tolalloc
+    from tolalloc.errors import StudyError
+
+    entry, key, message = ENTRY_CASES[case]
+    path = write_study(re.sub(r"^delta12x = .*$", f"delta12x = {entry}", paper_text, flags=re.M))
+    with pytest.raises(StudyError) as info:
+        tolalloc.load_study(path)
+    assert info.value.path == str(path)
+    assert key in info.value.key and message in str(info.value), str(info.value)
+
+
+def test_unknown_source_lists_the_chains_sources(paper_text, write_study):
+    import tolalloc
+    from tolalloc.errors import StudyError
+
+    path = write_study(paper_text.replace("delta12x = 10", "delta99x = 10"))
+    with pytest.raises(
+        StudyError,
+        match=r"delta12x, delta12y, delta12z, eps12x, eps12y, eps12z, "
+        r"\.\.\. \(36 in all\)$",
+    ):
+        tolalloc.load_study(path)
+
+
+def test_allocation_keys_are_read(with_tolerances):
+    """Lock, bounds and an own cost model, whose unset fields come from its kind's default."""
+    from tolalloc.study.costs import CostModel
+
+    study = with_tolerances(
+        'delta12x = { band = 10, min = 2, max = 40, cost = { model = "spotts" } }\n'
+        'eps15y = { band = 20, lock = true, cost = { model = "spotts" } }\neps15x = 5\n'
+        "delta12y = { band = 10, lock = true }\n",
+        replace=[
+            (
+                '[costs.angular]\nmodel = "reciprocal"\nA = 0.0\nB = 10.0',
+                '[costs.angular]\nmodel = "reciprocal"\nA = 0.5\nB = 30.0',
+            )
+        ],
+    )
+    d, e, plain = (study.tolerances[s] for s in ("delta12x", "eps15y", "eps15x"))
+    assert (d.locked, d.min_band, d.max_band) == (False, 2.0, 40.0)
+    assert (e.locked, e.min_band, e.max_band) == (True, None, None)
+    assert d.cost == CostModel(model="spotts", A=0.0, B=10.0)
+    assert e.cost == CostModel(model="spotts", A=0.5, B=30.0)
+    assert plain.cost is None and not plain.locked
+    assert study.tolerances["delta12y"].cost is None
+
+
+def test_cost_defaults_when_the_study_names_none(paper_text, write_study):
+    import tolalloc
+    from tolalloc.study.costs import CostModel
+
+    text, count = re.subn(r"\[costs\.(linear|angular)\]\n(?:[^\[\n][^\n]*\n|\n)*", "", paper_text)
+    assert count == 2 and "[costs" not in text
+    study = tolalloc.load_study(write_study(text))
+    assert study.costs == {"linear": CostModel(), "angular": CostModel()}
+
+
+def test_unknown_cost_kind_and_default_degree(paper_text, write_study, with_tolerances):
+    import tolalloc
+    from tolalloc.errors import StudyError
+
+    path = write_study(paper_text.replace("[costs.angular]", "[costs.volume]"))
+    with pytest.raises(StudyError) as info:
+        tolalloc.load_study(path)
+    assert info.value.key == "[costs]" and "'volume'" in str(info.value)
+    study = with_tolerances('delta23sy = { band = 3, profile = "polynomial" }\n')
+    assert study.tolerances["delta23sy"].degree == 3  # the README's default
+
+
+@pytest.mark.parametrize(
+    "line, key, message",
+    [
+        ('delta23sx = { band = 3, profile = "periodic", period_mm = -5 }', "period_mm", "positive"),
+        (
+            'delta23sy = { band = 3, profile = "polynomial", degree = 13 }',
+            "delta23sy degree",
+            "1 to 12",
+        ),
+    ],
+)
+def test_malformed_profile_names_its_key(paper_text, write_study, line, key, message):
+    import tolalloc
+    from tolalloc.errors import StudyError
+
+    name = line.split(" = ")[0]
+    path = write_study(re.sub(rf"^{name} = .*$", line, paper_text, flags=re.M))
+    with pytest.raises(StudyError) as info:
+        tolalloc.load_study(path)
+    assert key in info.value.key and message in str(info.value), str(info.value)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import io
 import json
+import tomllib
 
 import numpy as np
 import pandas as pd
@@ -21,6 +22,17 @@ def test_sensitivity_json_keys_and_values(cli, paper):
     assert set(records[0]) == {"name", "kind", "direction", "max_abs", "max_abs_px", "share_pct"}
     by = {(r["direction"], r["name"]): r for r in records}
     assert by[("x", "eps15y")]["share_pct"] == pytest.approx(30.95, abs=0.01)
+    # Pixels per drawing unit: x via the 0.0304 mm scan pitch, y via the 0.007 mm pixel
+    # pitch; um and arcsec (pi / 648000 rad) as drawn.
+    eps = by[("x", "eps15y")]
+    assert eps["max_abs_px"] == pytest.approx(eps["max_abs"] * np.pi / 648000 / 0.0304, rel=1e-9)
+    lin = by[("y", "delta12y")]
+    assert lin["max_abs_px"] == pytest.approx(lin["max_abs"] * 1e-3 / 0.007, rel=1e-9)
+    assert eps["max_abs"] == pytest.approx(455, rel=2e-3)  # the paper's Table 2, mm/rad
+    table = tolalloc.sensitivity_table(paper).set_index(["direction", "name"])
+    assert table.loc[("x", "eps15y"), "max_abs_unit"] == "mm/rad"
+    assert table.loc[("y", "delta12y"), "max_abs_unit"] == "mm/mm"
+    assert table.loc[("x", "eps15y"), "px_unit"] == "px/arcsec"
     assert by[("x", "eps15y")]["kind"] == "angular"
     assert by[("y", "delta12y")]["kind"] == "linear"
     for kind in ("linear", "angular"):
@@ -55,6 +67,7 @@ def test_evaluate_csv_and_json_match_the_model(cli, paper, tmp_path):
         "err_y_px",
     ]
     assert len(df) == 6 and list(df.row) == [1, 1, 2, 2, 3, 3]
+    assert list(df.x_mm) == [0, 50] * 3 and list(df.y_mm) == [0, -100] * 3
     # Row 2: delta23sx = 5 um shifts the image by exactly 5 um in x everywhere.
     np.testing.assert_allclose(df.err_x_mm[df.row == 2], 0.005, rtol=1e-9)
     np.testing.assert_allclose(df.err_x_px, df.err_x_mm / 0.0304, rtol=1e-7)
@@ -69,7 +82,8 @@ def test_evaluate_csv_and_json_match_the_model(cli, paper, tmp_path):
 
 def test_evaluate_defaults_to_the_field(paper):
     df = tolalloc.evaluate(paper, pd.DataFrame({"eps56x": [30.0]}))
-    assert len(df) == 121
+    field = tomllib.loads(paper.path.read_text())["field"]
+    assert len(df) == field["nx"] * field["ny"]
     rad = 30 * np.pi / 648000
     J = paper.model.jacobian(paper.field_mm)[1, :, paper.sources.index("eps56x")]
     np.testing.assert_allclose(df.err_y_mm, J * rad, rtol=1e-3)

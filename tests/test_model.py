@@ -112,7 +112,7 @@ def test_exact_minus_first_order_shrinks_quadratically(paper, spec):
 
 def test_zero_error_gives_zero_image_error(paper):
     ex, ey = paper.model.image_error(np.zeros((3, 36)), paper.field_mm)
-    assert ex.shape == ey.shape == (3, 121)
+    assert ex.shape == ey.shape == (3, 12 * 11)
     assert np.abs(ex).max() < 1e-12 and np.abs(ey).max() < 1e-15
 
 

@@ -195,12 +195,9 @@ def test_yield_interval_is_wilson(paper):
     assert result.ppm_out == pytest.approx(1e6 * (1 - p))
 
 
-def test_stacks_are_the_closed_forms(with_tolerances):
+def test_stacks_are_the_closed_forms(at_points):
     """Two sources at one point: WC = sum |a| t, RSS = sqrt(sum a^2 t^2)."""
-    study = with_tolerances(
-        "delta12x = 10\neps56y = 20\n",
-        replace=[("x_mm = [-100.0, 100.0]", "x_mm = [0.0, 0.0]"), ("nx = 11", "nx = 1")],
-    )
+    study = at_points("delta12x = 10\neps56y = 20\n")
     r = simulate(study, 2048, seed=0)
     a1 = 1e-3 * 10 / 0.0304
     a2 = 385 * 20 * np.pi / 648000 / 0.0304
@@ -227,7 +224,9 @@ def test_distributions_have_their_spread(with_tolerances):
 def test_mean_shift_moves_the_mean(with_tolerances):
     study = with_tolerances("delta12x = { band = 10, shift_fraction = 0.3 }\n")
     r = simulate(study, 8 * BLOCK_SIZE, seed=4)
-    assert r.mean_px[:, 0] * 0.0304 * 1e3 == pytest.approx(np.full(121, 3.0), abs=0.05)
+    assert r.mean_px[:, 0] * 0.0304 * 1e3 == pytest.approx(
+        np.full(len(study.field_mm), 3.0), abs=0.05
+    )
 
 
 def test_fixed_value_is_exact(with_tolerances):

@@ -3,6 +3,8 @@ D(y), eq. 18) at every field point, and the shares of Fig. 5."""
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 
@@ -72,8 +74,24 @@ def test_tables_hold_off_the_grid(paper):
 FIG5 = {("x", "eps15y"): 31.0, ("x", "eps56y"): 26.2, ("y", "eps15x"): 37.6, ("y", "eps56x"): 32.2}
 
 
-def test_fig5_shares(paper):
-    df = tolalloc.sensitivity_table(paper).set_index(["direction", "name"])
+@pytest.fixture
+def key_points(paper_text, write_study):
+    """The paper study on the paper's own 11 x 11 key-point grid, 20 mm apart.
+
+    The bundled study scans 12 columns (its lead error's period would alias
+    the paper's); Fig. 5 is computed on the paper's grid.
+    """
+    field = re.search(r"\[field\].*?\n(?=\[)", paper_text, flags=re.S).group(0)
+    grid = "[field]\nx_mm = [-100.0, 100.0]\ny_mm = [-100.0, 100.0]\nnx = 11\nny = 11\n\n"
+    study = tolalloc.load_study(write_study(paper_text.replace(field, grid)))
+    assert len(study.field_mm) == 121
+    return study
+
+
+@pytest.mark.parametrize("grid", ["key_points", "paper"])
+def test_fig5_shares(grid, request):
+    """On the paper's grid, and on the bundled field: the same corners, the same maxima."""
+    df = tolalloc.sensitivity_table(request.getfixturevalue(grid)).set_index(["direction", "name"])
     for key, pct in FIG5.items():
         assert abs(df.loc[key, "share_pct"] - pct) < 0.1 / 2 + 1e-9, key
     # Fig. 5: the six x-direction linear sources share equally.

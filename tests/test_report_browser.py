@@ -63,6 +63,8 @@ def browser_page(tmp_path_factory):
 def _value(text: str):
     """The sort key a reader expects, parsed independently of sort.js."""
     text = text.replace("\u2212", "-").replace("\u00b1", " ").replace("+-", " ")
+    if not re.match(r"^[\s<>~(]*[-+]?\.?\d", text):
+        return (1, text)  # a name such as delta12x is text, not 12
     nums = re.findall(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?", text)
     return (0, tuple(float(n) for n in nums)) if nums else (1, text)
 
@@ -89,7 +91,10 @@ def test_every_column_of_every_table_sorts_by_value(browser_page):
             up = _column(page, table, col)
             numeric = [_value(v) for v in up if _value(v)[0] == 0]
             assert [_value(v) for v in up[: len(numeric)]] == sorted(numeric), (table, col, up)
-            assert all(_value(v)[0] == 1 for v in up[len(numeric) :]), (table, col, up)
+            text = up[len(numeric) :]
+            assert all(_value(v)[0] == 1 for v in text), (table, col, up)
+            if col == 0:  # names: alphabetical
+                assert text == sorted(text), (table, up)
             page.click(header)
             down = _column(page, table, col)
             rev = [_value(v) for v in down[: len(numeric)]]

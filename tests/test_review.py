@@ -3,9 +3,12 @@ browser (headless Chromium) loading the report."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
 import shutil
+import tomllib
 from html.parser import HTMLParser
 from pathlib import Path
 
@@ -101,7 +104,34 @@ def test_every_section_and_figure_is_there(review_html):
     assert review.verdict.upper() in text
     for name in review.top_sources():
         assert name in text
-    assert review.study.sha256 in text
+    assert hashlib.sha256(review.study.path.read_bytes()).hexdigest() in text
+
+
+def test_report_shows_numbers_computed_outside_tolalloc(review_html):
+    """The report's numbers against the study file read with tomllib and the paper."""
+    review, html, _ = review_html
+    doc = tomllib.loads(review.study.path.read_text())
+    # Cost: reciprocal B / T (B = 10) by default, Spotts B / T^2 (B = 400) where given,
+    # every random band, the locked rail (23s) included.
+    cost = 0.0
+    for value in doc["tolerances"].values():
+        band = value["band"] if isinstance(value, dict) else value
+        spotts = isinstance(value, dict) and value.get("cost", {}).get("model") == "spotts"
+        cost += 400.0 / band**2 if spotts else 10.0 / band
+    card = re.search(r'cost \(relative\)</div><div class="v">([^<]+)</div>', html)
+    assert float(card.group(1)) == pytest.approx(cost, rel=1e-3)
+    # Every band as drawn.
+    page = Outline(html)
+    cells = " ".join(page.text)
+    for name, value in doc["tolerances"].items():
+        band = value["band"] if isinstance(value, dict) else value
+        assert re.search(rf"{name}\s*\+-{band:g}\b", cells), name
+    # Fig. 5: eps15y's share of the angular x group is 30.95 % in the paper.
+    row = re.search(r"<tr><td>eps15y</td><td>([0-9.]+)</td>", html)
+    assert float(row.group(1)) == pytest.approx(30.95, abs=0.1)
+    # Provenance: the samples asked for, the seed, the study's bytes.
+    assert re.search(r"<dt>samples</dt><dd>4096</dd>", html)
+    assert re.search(r"<dt>seed</dt><dd>3</dd>", html)
 
 
 def test_no_external_url(review_html):
@@ -125,10 +155,11 @@ def test_same_study_and_seed_same_report_but_the_date(review_html):
     assert all('id="report-date"' in a for a, _ in differ), differ[:2]
     import datetime
 
-    fixed = datetime.date(2020, 1, 2)
     from tolalloc.report.html import render
 
-    assert render(review, fixed) == render(review, fixed)
+    dated = render(review, datetime.date(2020, 1, 2))
+    assert '<dd id="report-date">2020-01-02</dd>' in dated
+    assert dated.replace("2020-01-02", "X") == html.replace(datetime.date.today().isoformat(), "X")
 
 
 def test_review_command_writes_the_default_report(cli, paper_text, tmp_path, monkeypatch):

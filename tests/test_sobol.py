@@ -28,13 +28,14 @@ def test_ishigami_through_the_same_analysis_path():
 
 
 def test_not_a_power_of_two_is_refused():
-    with pytest.raises(tolalloc.TolallocError, match="power of two"):
+    with pytest.raises(tolalloc.ParameterError, match="power of two") as info:
         sobol_indices(["a"], None, ishigami, 1000)
+    assert info.value.parameter == "n"
 
 
 ONE_POINT = [
     ("x_mm = [-100.0, 100.0]", "x_mm = [30.0, 30.0]"),
-    ("nx = 11", "nx = 1"),
+    ("nx = 12", "nx = 1"),
     ("y_mm = [-100.0, 100.0]", "y_mm = [-40.0, -40.0]"),
     ("ny = 11", "ny = 1"),
 ]

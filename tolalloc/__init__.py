@@ -13,34 +13,56 @@ figures::
     tolalloc.plot_sweep(tolalloc.sweep(study, 0.4, 3.0, 12))   # cost against budget
     tolalloc.run_review(study).to_html()       # the design-review report
 
+Every error meant for the user is a :class:`TolallocError` (a ``ValueError``):
+:class:`StudyError` for a bad file, :class:`ParameterError` for a bad argument
+(naming the parameter), :class:`InfeasibleBudget`, :class:`NumericalError`.
+
 Names are imported on first use, so that a command loads only what it needs
-(cvxpy alone takes most of a second).
+(cvxpy alone takes most of a second); ``dir(tolalloc)`` lists them all.
 """
 
-from importlib import import_module
-
-from tolalloc.errors import TolallocError
+from tolalloc.errors import (
+    InfeasibleBudget,
+    NumericalError,
+    ParameterError,
+    StudyError,
+    TolallocError,
+)
+from tolalloc.lazy import lazy_exports
 from tolalloc.study.loader import Study, load_study
 from tolalloc.version import __version__
 
+# Each lazy name and the module that defines it (the subpackages re-export the
+# same objects; tests/test_api.py checks that both agree).
 _LAZY = {
-    "allocate": "analysis.allocation",
-    "evaluate": "analysis.evaluation",
-    "sobol": "analysis.ranking",
-    "sweep": "analysis.allocation",
-    "simulate": "analysis.montecarlo",
-    "plot_sweep": "report.plots",
-    "run_review": "report.review",
-    "jacobian_px": "analysis.sensitivity",
-    "sensitivity_table": "analysis.sensitivity",
+    "allocate": "tolalloc.analysis.allocation",
+    "sweep": "tolalloc.analysis.allocation",
+    "AllocationResult": "tolalloc.analysis.allocation",
+    "evaluate": "tolalloc.analysis.evaluation",
+    "validate": "tolalloc.analysis.validation",
+    "simulate": "tolalloc.analysis.montecarlo",
+    "SimulationResult": "tolalloc.analysis.results",
+    "sobol": "tolalloc.analysis.ranking",
+    "SobolResult": "tolalloc.analysis.ranking",
+    "jacobian_px": "tolalloc.analysis.sensitivity",
+    "sensitivity_table": "tolalloc.analysis.sensitivity",
+    "LocalBackend": "tolalloc.analysis.backends",
+    "DaskBackend": "tolalloc.analysis.backends",
+    "run_review": "tolalloc.report.review",
+    "Review": "tolalloc.report.review",
+    "plot_sweep": "tolalloc.report.plots",
 }
 
-# No module is named like a function here: importing it would bind the module,
-# not the function, on the package (and this hook would never be asked).
-__all__ = ["Study", "TolallocError", "load_study", "__version__", *_LAZY]
+__all__ = [
+    "InfeasibleBudget",
+    "NumericalError",
+    "ParameterError",
+    "Study",
+    "StudyError",
+    "TolallocError",
+    "__version__",
+    "load_study",
+    *_LAZY,
+]
 
-
-def __getattr__(name):
-    if name in _LAZY:
-        return getattr(import_module(f".{_LAZY[name]}", __name__), name)
-    raise AttributeError(f"module 'tolalloc' has no attribute {name!r}")
+__getattr__, __dir__ = lazy_exports(__name__, _LAZY, globals())

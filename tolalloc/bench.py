@@ -9,6 +9,8 @@
 - ``linear_per_s``: the first-order model as one matrix product;
 - ``exact_profiles_per_s``: the exact model with the study's rail profiles
   (Newton crossing), as the Monte Carlo engine runs it;
+- ``sampling_per_s``: machines per second drawn from the bands (distributions
+  and rail profiles scaled into their bands), one 2048-machine block at a time;
 - ``simulate_1e6_peak_mb``: peak memory of a 10^6-machine ``simulate`` (child process);
 - ``sobol_n4096_s``, ``review_s``: wall times of a Sobol run (N = 2^12) and of ``review``.
 
@@ -30,13 +32,15 @@ from pathlib import Path
 
 import numpy as np
 
+from tolalloc import studies
 from tolalloc.model.transforms import rotation_xyz
-from tolalloc.study.loader import load_study
+from tolalloc.study.loader import Study, load_study
 
-PAPER = Path(__file__).resolve().parents[1] / "studies" / "line_scan_paper.toml"
+# Package data (tolalloc.studies), so that an installed wheel benchmarks too.
+PAPER = studies.path("line_scan_paper")
 
 
-def plain_loop(study, errors, points):
+def plain_loop(study: Study, errors: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Image errors, one machine and one point at a time, with 4x4 numpy products."""
     joints, cam = study.chain.joints, study.camera
     n_obj = len(study.chain.object)
@@ -100,7 +104,7 @@ def _best(fn, repeats):
     return min(times)
 
 
-def model_rates(study, quick):
+def model_rates(study: Study, quick: bool) -> dict:
     P, model = study.field_mm, study.model
     n = 10_000
     E = _errors(study, n)
@@ -124,15 +128,21 @@ def model_rates(study, quick):
     }
 
 
-def profile_rate(study):
-    from tolalloc.analysis.montecarlo import pixel_errors
+def profile_rates(study: Study) -> dict:
+    """Sampling (machines per second) and the exact model with rail profiles
+    (sample-points per second), on one Monte Carlo block."""
+    from tolalloc.analysis.montecarlo import BLOCK_SIZE, pixel_errors
     from tolalloc.analysis.sampling import space_for
 
     space = space_for(study)
-    u = np.random.default_rng(1).random((2048, space.dimension))
+    u = np.random.default_rng(1).random((BLOCK_SIZE, space.dimension))
     machines = space.map(u)
-    t = _best(lambda: pixel_errors(study, machines), 3)
-    return 2048 * len(study.field_mm) / t
+    sampling = _best(lambda: space.map(u), 3)
+    model = _best(lambda: pixel_errors(study, machines), 3)
+    return {
+        "exact_profiles_per_s": BLOCK_SIZE * len(study.field_mm) / model,
+        "sampling_per_s": BLOCK_SIZE / sampling,
+    }
 
 
 def _child(args):
@@ -147,13 +157,13 @@ def _child(args):
     return wall, max(peak, before) / 1024.0, proc.stdout
 
 
-def run(quick=False, study_path=PAPER) -> dict:
+def run(quick: bool = False, study_path: Path = PAPER) -> dict:
     from tolalloc.analysis.ranking import sobol
 
     study = load_study(study_path)
     out = {"quick": quick, "study": str(study_path), "field_points": len(study.field_mm)}
     out |= model_rates(study, quick)
-    out["exact_profiles_per_s"] = profile_rate(study)
+    out |= profile_rates(study)
     out["ratio_exact_loop"] = out["exact_per_s"] / out["loop_per_s"]
     out["ratio_exact_linear"] = out["exact_per_s"] / out["linear_per_s"]
     out |= {
@@ -184,7 +194,7 @@ TARGETS = {
 }
 
 
-def main(argv=None):
+def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m tolalloc.bench", description=__doc__.split("\n")[0]
     )

@@ -1,9 +1,18 @@
-"""The ``tolalloc`` command: a thin layer over the Python API."""
+"""The ``tolalloc`` command: a thin layer over the Python API.
+
+The API checks its own arguments and raises :class:`~tolalloc.errors.ParameterError`
+naming the Python parameter; this layer prints it with the command's flag for that
+parameter (``sobol_samples`` becomes ``--sobol-samples``), and maps every
+:class:`~tolalloc.errors.TolallocError` to its exit code (:func:`~tolalloc.errors.exit_code`:
+2 for bad input, 3 for a numerical failure), one line on stderr, no traceback.
+"""
 
 from __future__ import annotations
 
 import functools
+import inspect
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -14,8 +23,9 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from tolalloc.errors import TolallocError
+from tolalloc.errors import ParameterError, TolallocError, exit_code
 from tolalloc.study.loader import load_study
+from tolalloc.version import __version__
 
 app = typer.Typer(
     help="Monte Carlo tolerance allocation for line-scan vision inspection machines.",
@@ -28,20 +38,136 @@ err = Console(stderr=True)
 
 StudyArg = Annotated[Path, typer.Argument(help="Study file (TOML).", show_default=False)]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON for scripting.")]
+CalibrationOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--calibration",
+        help="Calibration model instead of the study's: none, offset, rigid, similarity, "
+        "affine or polynomial:DEGREE.",
+        show_default=False,
+    ),
+]
+
+
+#: API parameters whose command-line option has another name.
+API_TO_OPTION = {
+    "threshold_pct": "threshold",
+    "name": "backend",
+    "out": "out_file",
+    "low": "sweep",
+    "high": "sweep",
+    "n": "sweep",
+}
+#: Exit code of an error that is not the user's: a bug, reported in one line.
+INTERNAL_ERROR = 1
+
+
+def options(command) -> dict[str, str]:
+    """Each parameter of a command function, and its long option (``--sobol-samples``).
+
+    Read from the ``typer.Option`` declarations in the signature, so that the
+    message names exactly the flag the user typed.
+    """
+    flags = {}
+    for name, param in inspect.signature(command, eval_str=True).parameters.items():
+        meta = getattr(param.annotation, "__metadata__", ())
+        info = next((m for m in meta if isinstance(m, typer.models.OptionInfo)), None)
+        if info is None:
+            continue
+        decls = [d for d in (info.default, *info.param_decls) if isinstance(d, str)]
+        decls = [d for d in decls if d.startswith("--")]
+        if decls:  # every option here names its flag
+            flags[name] = max(decls, key=len)
+    return flags
+
+
+def message_for(exc: TolallocError, command=None) -> str:
+    """The error's one line, its parameter named by the command's flag where it has one."""
+    if isinstance(exc, ParameterError) and command is not None:
+        flag = options(command).get(API_TO_OPTION.get(exc.parameter, exc.parameter))
+        if flag is not None:
+            return f"{flag}: {exc.detail}"
+    return str(exc)
 
 
 def user_errors(fn):
-    """Turn a TolallocError into one clear line on stderr and exit code 2."""
+    """A TolallocError becomes one line on stderr and its exit code; no traceback.
+
+    Anything else is a bug: one line asking for a report, exit code 1
+    (``TOLALLOC_TRACEBACK=1`` shows the traceback).
+    """
 
     @functools.wraps(fn)
     def wrapper(*args, **kwargs):
         try:
             return fn(*args, **kwargs)
         except TolallocError as exc:
-            err.print(f"[bold red]error:[/] {escape(str(exc))}", highlight=False, soft_wrap=True)
-            raise typer.Exit(2) from None
+            text = message_for(exc, fn)
+            err.print(f"[bold red]error:[/] {escape(text)}", highlight=False, soft_wrap=True)
+            raise typer.Exit(exit_code(exc)) from None
+        except (typer.Exit, typer.Abort, KeyboardInterrupt):
+            raise
+        except Exception as exc:
+            if os.environ.get("TOLALLOC_TRACEBACK"):
+                raise
+            text = f"internal error (please report it): {type(exc).__name__}: {exc}"
+            err.print(f"[bold red]error:[/] {escape(text)}", highlight=False, soft_wrap=True)
+            raise typer.Exit(INTERNAL_ERROR) from None
 
     return wrapper
+
+
+def _version(value: bool):
+    if value:
+        out.print(f"tolalloc {__version__}", highlight=False)
+        raise typer.Exit()
+
+
+@app.callback()
+def _main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version", callback=_version, is_eager=True, help="Print the version and exit."
+        ),
+    ] = False,
+):
+    """Monte Carlo tolerance allocation for line-scan vision inspection machines."""
+
+
+def parse_calibration(text: str) -> tuple[str, int]:
+    """``MODEL`` or ``polynomial:DEGREE`` as ``(model, degree)``."""
+    from tolalloc.study.calibration import MODELS
+
+    model, sep, degree = text.partition(":")
+    if model not in MODELS:
+        raise ParameterError(
+            "calibration", f"expected one of {', '.join(MODELS)} (polynomial:DEGREE), got {text!r}"
+        )
+    if model != "polynomial":
+        if sep:
+            raise ParameterError("calibration", f"only polynomial takes a degree, got {text!r}")
+        return model, 0
+    if not degree.isdigit() or int(degree) < 2:
+        raise ParameterError(
+            "calibration", f"expected polynomial:DEGREE with a whole DEGREE >= 2, got {text!r}"
+        )
+    return model, int(degree)
+
+
+def load(study: Path, calibration: str | None = None):
+    """The study, fitting ``--calibration``'s model instead of its own when given."""
+    from tolalloc.errors import StudyError
+
+    if calibration is not None:
+        model, degree = parse_calibration(calibration)  # before reading the file
+    s = load_study(study)
+    if calibration is None:
+        return s
+    try:
+        return s.with_calibration(model, degree)
+    except StudyError as exc:
+        raise ParameterError("calibration", f"{calibration}: {exc.detail}") from None
 
 
 def emit_json(obj) -> None:
@@ -50,23 +176,41 @@ def emit_json(obj) -> None:
 
 @app.command()
 @user_errors
-def sensitivity(study: StudyArg, as_json: JsonOpt = False):
+def sensitivity(study: StudyArg, as_json: JsonOpt = False, calibration: CalibrationOpt = None):
     """First-order sensitivity of each source, its largest value over the field and
     its share of its group (linear or angular) per image direction (paper Fig. 5)."""
-    from tolalloc.analysis.sensitivity import sensitivity_table
+    from tolalloc.analysis.sensitivity import (
+        calibration_table,
+        removed_by_source,
+        sensitivity_table,
+    )
 
-    s = load_study(study)
+    s = load(study, calibration)
     df = sensitivity_table(s)
+    terms = calibration_table(s)
+    per_source = removed_by_source(terms)
+    removed_keys = ["raw_max_px", "calibrated_max_px", "removed_pct"]
     if as_json:
         keys = ["name", "kind", "direction", "max_abs", "max_abs_px", "share_pct"]
-        emit_json(df[keys].to_dict(orient="records"))
+        records = df[keys].to_dict(orient="records")
+        for rec in records:
+            key = (rec["name"], rec["direction"])
+            rec.update(per_source.loc[key, removed_keys].to_dict())
+            mine = terms[(terms.source == rec["name"]) & (terms.direction == rec["direction"])]
+            mine = mine[mine.term != ""]
+            rec["terms"] = mine[["term", *removed_keys]].to_dict(orient="records")
+        emit_json(records)
         return
+    calibrated = s.calibration.model != "none"
     for direction, part in df.groupby("direction", sort=False):
         part = part[part.max_abs > 0].sort_values(["kind", "share_pct"], ascending=[False, False])
         t = Table(title=f"{s.name}: image {direction} sensitivities, max over the field")
-        for col in ("source", "kind", "max |S|", "unit", "max |S| px", "px unit", "share %"):
+        cols = ["source", "kind", "max |S|", "unit", "max |S| px", "px unit", "share %"]
+        cols += ["removed %"] if calibrated else []
+        for col in cols:
             t.add_column(col, justify="right" if "S" in col or "%" in col else "left")
         for r in part.itertuples():
+            extra = [f"{per_source.loc[(r.name, direction), 'removed_pct']:.1f}"]
             t.add_row(
                 r.name,
                 r.kind,
@@ -75,8 +219,15 @@ def sensitivity(study: StudyArg, as_json: JsonOpt = False):
                 f"{r.max_abs_px:.4g}",
                 r.px_unit,
                 f"{r.share_pct:.1f}",
+                *(extra if calibrated else []),
             )
         out.print(t)
+    if calibrated:
+        out.print(
+            f"removed %: share of the largest sensitivity the {s.calibration.model} calibration "
+            "removes (a rail profile: its largest term; negative: calibration adds error).",
+            style="dim",
+        )
 
 
 @app.command()
@@ -113,9 +264,7 @@ def parse_samples(text: str):
     except ValueError:
         value = float("nan")
     if not value.is_integer() or value <= 0:
-        raise TolallocError(
-            f"expected a positive whole number or 'auto', got {text!r}", key="--samples"
-        )
+        raise ParameterError("samples", f"expected a positive whole number or 'auto', got {text!r}")
     return int(value)
 
 
@@ -158,14 +307,16 @@ def simulate(
     backend: BackendOpt = "local",
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
+    calibration: CalibrationOpt = None,
 ):
     """Monte Carlo: draw machines within their bands, report yield against the budget."""
     from tolalloc.analysis.montecarlo import simulate as run
+    from tolalloc.progress import Bar
 
     n = parse_samples(samples)
-    s = load_study(study)
-    with _Backend(backend, scheduler) as where:
-        result = run(s, n, seed, show_progress=True, backend=where)
+    s = load(study, calibration)
+    with _Backend(backend, scheduler) as where, Bar("simulating") as bar:
+        result = run(s, n, seed, progress=bar, backend=where)
     if as_json:
         emit_json(result.to_dict())
         return
@@ -174,7 +325,8 @@ def simulate(
         f"[bold]{s.name}[/]: {result.samples} machines{' (auto)' if result.auto else ''}, "
         f"seed {seed}\n"
         f"yield {100 * result.yield_:.3f} % (95 % CI {100 * lo:.3f} to {100 * hi:.3f} %), "
-        f"{result.ppm_out:.0f} ppm out of budget",
+        f"{result.ppm_out:.0f} ppm out of budget"
+        + ("" if s.calibration.model == "none" else f"\nafter calibration: {result.calibration}"),
         highlight=False,
     )
     t = Table(title="worst |error| over the field")
@@ -185,10 +337,32 @@ def simulate(
     rows += [("Bender stack", "bender_px")]
     dirs = [result.direction(d) for d in "xy"]
     for label, key in rows:
-        t.add_row(label, *(f"{r[key]:.3f}" for r in dirs))
+        t.add_row(label, *("-" if r[key] is None else f"{r[key]:.3f}" for r in dirs))
     t.add_row("Cpk (field min)", *("-" if r["cpk"] is None else f"{r['cpk']:.2f}" for r in dirs))
     out.print(t)
     out.print("WC, RSS, Bender: first-order stacks at their worst field point.", style="dim")
+    _print_lengths(result.lengths_to_dict())
+
+
+def _print_lengths(lengths: dict | None) -> None:
+    if lengths is None:
+        return
+    t = Table(title="change of the measured lengths after calibration")
+    for col in ("length", "nominal [mm]", "mean [um]", "std [um]", "RSS stack [um]"):
+        t.add_column(escape(col), justify="left" if col == "length" else "right")
+    for m in lengths["measurands"]:
+        t.add_row(
+            m["name"],
+            f"{m['length_mm']:.2f}",
+            *(f"{m[k]:.3f}" for k in ("mean_um", "std_um", "rss_um")),
+        )
+    out.print(t)
+    w, budget = lengths["worst"], lengths["budget_um"]
+    out.print(
+        f"worst |change| per machine: p99.73 {w['p99_73']:.3f} um, max {w['max']:.3f} um"
+        + ("" if budget is None else f" (budget {budget:g} um)"),
+        highlight=False,
+    )
 
 
 def parse_point(text: str | None):
@@ -197,7 +371,7 @@ def parse_point(text: str | None):
     try:
         x, y = (float(v) for v in text.split(","))
     except ValueError:
-        raise TolallocError(f"expected X_MM,Y_MM, got {text!r}", key="--point") from None
+        raise ParameterError("point", f"expected X_MM,Y_MM, got {text!r}") from None
     return x, y
 
 
@@ -220,13 +394,14 @@ def sobol(
     backend: BackendOpt = "local",
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
+    calibration: CalibrationOpt = None,
 ):
     """Sobol indices (SALib): which error sources drive the image error over their bands."""
     from tolalloc.analysis.ranking import check_power_of_two
     from tolalloc.analysis.ranking import sobol as run
 
-    check_power_of_two(samples)
-    s = load_study(study)
+    check_power_of_two(samples, "samples")  # before reading the study
+    s = load(study, calibration)
     with _Backend(backend, scheduler) as where:
         result = run(s, samples, seed, groups, second_order, parse_point(point), backend=where)
     if as_json:
@@ -325,11 +500,9 @@ def parse_sweep(text: str):
         lo, hi, n = text.split(":")
         lo, hi, n = float(lo), float(hi), int(n)
     except ValueError:
-        raise TolallocError(
-            f"expected LO:HI:N (px, px, count), got {text!r}", key="--sweep"
-        ) from None
+        raise ParameterError("sweep", f"expected LO:HI:N (px, px, count), got {text!r}") from None
     if not 0 < lo < hi or n < 2:
-        raise TolallocError(f"expected 0 < LO < HI and N >= 2, got {text!r}", key="--sweep")
+        raise ParameterError("sweep", f"expected 0 < LO < HI and N >= 2, got {text!r}")
     return lo, hi, n
 
 
@@ -357,12 +530,15 @@ def allocate(
     backend: BackendOpt = "local",
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
+    calibration: CalibrationOpt = None,
 ):
     """Cheapest tolerances that meet the pixel budget, verified by Monte Carlo."""
     from tolalloc.analysis import allocation as al
+    from tolalloc.files import check_output_path
 
-    _check_allocate_options(budget_x, budget_y, yield_target, method, samples, out_file)
-    s = load_study(study)
+    if out_file is not None:  # before the long run; allocate checks its own arguments
+        check_output_path(out_file, overwrite=False, parameter="out_file")
+    s = load(study, calibration)
     if sweep is not None:
         df = al.sweep(s, *parse_sweep(sweep), method=method)
         if as_json:
@@ -374,9 +550,11 @@ def allocate(
         else:
             _print_sweep(df)
         return
-    with _Backend(backend, scheduler) as where:
+    from tolalloc.progress import Bar
+
+    with _Backend(backend, scheduler) as where, Bar("verifying") as bar:
         result = al.allocate(
-            s, budget_x, budget_y, yield_target, method, samples, seed, True, backend=where
+            s, budget_x, budget_y, yield_target, method, samples, seed, bar, backend=where
         )
     if out_file is not None:
         from tolalloc.study.revisions import write_revision
@@ -386,26 +564,6 @@ def allocate(
         emit_json(result.to_dict())
     else:
         _print_allocation(result, out_file)
-
-
-def _check_allocate_options(budget_x, budget_y, yield_target, method, samples, out_file):
-    for key, v in (("--budget-x", budget_x), ("--budget-y", budget_y)):
-        if v is not None and not v > 0:
-            raise TolallocError(f"expected a positive budget in px, got {v}", key=key)
-    if yield_target is not None and not 0 < yield_target < 1:
-        raise TolallocError(
-            f"expected a fraction between 0 and 1, got {yield_target}", key="--yield"
-        )
-    if method is not None and method not in ("rss", "wc"):
-        raise TolallocError(f"expected 'rss' or 'wc', got {method!r}", key="--method")
-    if samples is not None and samples <= 0:
-        raise TolallocError(
-            f"expected a positive number of samples, got {samples}", key="--samples"
-        )
-    if out_file is not None and out_file.exists():
-        raise TolallocError(
-            "exists already; it is never overwritten (choose another name)", str(out_file)
-        )
 
 
 def _print_sweep(df):
@@ -500,24 +658,20 @@ def review(
     sobol_samples: Annotated[int | None, typer.Option("--sobol-samples", help="SALib's N.")] = None,
     seed: SeedOpt = 0,
     as_json: JsonOpt = False,
+    calibration: CalibrationOpt = None,
 ):
     """The design review: every analysis of the study in one self-contained HTML report."""
     import time
 
-    from tolalloc.analysis.ranking import check_power_of_two
-    from tolalloc.files import write_atomic
-    from tolalloc.report.review import STEPS, run_review
+    from tolalloc.files import check_output_path, write_atomic
+    from tolalloc.progress import Steps
+    from tolalloc.report.review import run_review
 
-    if samples is not None and samples <= 0:
-        raise TolallocError(
-            f"expected a positive number of samples, got {samples}", key="--samples"
-        )
-    if sobol_samples is not None:
-        check_power_of_two(sobol_samples)
     t0 = time.perf_counter()
-    s = load_study(study)
+    s = load(study, calibration)
     path = output if output is not None else Path("reports") / f"{s.name}.html"
-    with _steps(len(STEPS)) as step:
+    check_output_path(path, overwrite=True, parameter="output")  # before the long run
+    with Steps("reviewing") as step:
         result = run_review(s, samples, sobol_samples, seed, step)
         step("report")
         html = result.to_html()
@@ -536,26 +690,14 @@ def review(
     out.print(f"wrote {path} ({summary['wall_s']:.1f} s)", highlight=False)
 
 
-class _steps:
-    """A one-line status on stderr naming the running step (terminals only)."""
-
-    def __init__(self, total):
-        self.status = None
-
-    def __enter__(self):
-        if sys.stderr.isatty():
-            self.status = err.status("reviewing")
-            self.status.__enter__()
-        return self
-
-    def __call__(self, name):
-        if self.status is not None:
-            self.status.update(f"reviewing: {name}")
-
-    def __exit__(self, *exc):
-        if self.status is not None:
-            self.status.__exit__(*exc)
+def _one_line_warning(message, category, filename, lineno, file=None, line=None):
+    # A study's warning is for the engineer, not a programmer: no source line.
+    print(f"warning: {message}", file=sys.stderr if file is None else file)
 
 
-def main():
+def main() -> None:
+    """The console script ``tolalloc``."""
+    import warnings
+
+    warnings.showwarning = _one_line_warning
     app()

@@ -9,22 +9,50 @@ from __future__ import annotations
 
 import collections
 import os
+from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 
-from tolalloc.errors import TolallocError
+from tolalloc import arguments
+from tolalloc.errors import ParameterError, TolallocError
 
 BACKENDS = ("local", "dask")
 
 
 class LocalBackend:
-    """numpy and numba over blocks, in threads (numpy's kernels release the GIL)."""
+    """numpy and numba over blocks, in threads (numpy's kernels release the GIL).
+
+    Parameters
+    ----------
+    workers : int, optional
+        Threads (>= 1; 1 runs the blocks one after the other here). Default:
+        the machine's cores.
+    """
 
     name = "local"
 
     def __init__(self, workers: int | None = None):
-        self.workers = workers or os.cpu_count() or 1
+        if workers is None:
+            self.workers = os.cpu_count() or 1
+        else:
+            self.workers = arguments.positive_int("workers", workers)
 
-    def map(self, fn, study, jobs):
+    def map(self, fn: Callable, study, jobs: Iterable[tuple]) -> Iterator:
+        """``fn(study, *job)`` for each job, yielded in job order.
+
+        Parameters
+        ----------
+        fn : callable
+            The task: ``fn(study, *job)``.
+        study : Study
+            Passed to every task.
+        jobs : iterable of tuple
+            Each task's further arguments.
+
+        Yields
+        ------
+        object
+            The tasks' results, in the order of ``jobs``.
+        """
         jobs = list(jobs)
         if self.workers <= 1 or len(jobs) <= 1:
             yield from (fn(study, *job) for job in jobs)
@@ -56,6 +84,9 @@ class DaskBackend:
     name = "dask"
 
     def __init__(self, scheduler: str | None = None, n_workers: int = 2):
+        n_workers = arguments.positive_int("n_workers", n_workers)
+        if scheduler is not None and not isinstance(scheduler, str):
+            raise ParameterError("scheduler", f"expected an address string, got {scheduler!r}")
         try:
             from dask.distributed import Client, LocalCluster
         except ImportError:
@@ -74,9 +105,7 @@ class DaskBackend:
             else:
                 self.client = Client(scheduler, timeout=5)
         except OSError as exc:
-            raise TolallocError(
-                f"cannot reach the Dask scheduler ({exc})", key="--scheduler"
-            ) from None
+            raise ParameterError("scheduler", f"cannot reach the Dask scheduler ({exc})") from None
         self._shipped = {}
 
     @property
@@ -89,16 +118,74 @@ class DaskBackend:
             self._shipped[key] = (study, self.client.scatter(study, broadcast=True, hash=False))
         return self._shipped[key][1]
 
-    def map(self, fn, study, jobs):
+    def map(self, fn: Callable, study, jobs: Iterable[tuple]) -> Iterator:
+        """``fn(study, *job)`` for each job on the cluster, yielded in job order.
+
+        A block lost with its worker is computed again (its job fixes its
+        random numbers, so the bits are the same), the study re-sent to the
+        workers there are then; after :attr:`retries` losses in a row, or with
+        no worker back within :attr:`wait_s`, a :class:`TolallocError`.
+
+        Parameters
+        ----------
+        fn : callable
+            The task: ``fn(study, *job)``, importable on the workers.
+        study : Study
+            Sent to every worker once, then passed to every task.
+        jobs : iterable of tuple
+            Each task's further arguments.
+
+        Yields
+        ------
+        object
+            The tasks' results, in the order of ``jobs``.
+        """
         remote = self._ship(study)
         window = 4 * self.workers
-        futures = collections.deque()
-        for job in jobs:
-            futures.append(self.client.submit(fn, remote, *job, pure=False))
-            if len(futures) >= window:
-                yield futures.popleft().result()
-        while futures:
-            yield futures.popleft().result()
+        pending = collections.deque()  # (job, future), in job order
+        jobs = iter(jobs)
+        losses = 0
+        while True:
+            for job in jobs:
+                pending.append((job, self.client.submit(fn, remote, *job, pure=False)))
+                if len(pending) >= window:
+                    break
+            if not pending:
+                return
+            job, future = pending[0]
+            try:
+                result = future.result()
+            except ZeroDivisionError as exc:
+                losses += 1
+                if losses > self.retries:
+                    raise TolallocError(
+                        f"the Dask cluster lost its workers {losses} times in a row "
+                        f"({type(exc).__name__}); giving up"
+                    ) from None
+                remote = self._recover(study)
+                pending = collections.deque(
+                    (j, self.client.submit(fn, remote, *j, pure=False)) for j, _ in pending
+                )
+                continue
+            losses = 0
+            pending.popleft()
+            yield result
+
+    #: Losses of a block in a row before giving up.
+    retries = 3
+    #: Seconds to wait for a worker to come back after a loss.
+    wait_s = 60.0
+
+    def _recover(self, study):
+        """Wait for a worker, then send the study again (the scattered copy may be gone)."""
+        try:
+            self.client.wait_for_workers(1, timeout=self.wait_s)
+        except (TimeoutError, OSError):
+            raise TolallocError(
+                f"the Dask cluster has no workers left (none came back within {self.wait_s:g} s)"
+            ) from None
+        self._shipped.pop(id(study), None)
+        return self._ship(study)
 
     def close(self):
         self.client.close()
@@ -106,12 +193,54 @@ class DaskBackend:
             self.cluster.close()
 
 
-def get_backend(name="local", scheduler=None, workers=None):
-    """A backend by name; ``scheduler`` only for ``"dask"``."""
-    if name not in BACKENDS:
-        raise TolallocError(f"expected one of {', '.join(BACKENDS)}, got {name!r}", key="--backend")
+def _lost_errors() -> tuple[type[BaseException], ...]:
+    """The exceptions by which dask says a task's worker or data was lost, not its code."""
+    from concurrent.futures import CancelledError
+
+    from distributed import KilledWorker
+    from distributed.comm import CommClosedError
+
+    lost = [CancelledError, KilledWorker, CommClosedError]
+    try:
+        from distributed.client import FutureCancelledError
+
+        lost.append(FutureCancelledError)
+    except ImportError:  # older distributed: a plain CancelledError
+        pass
+    return tuple(lost)
+
+
+def get_backend(
+    name: str = "local", scheduler: str | None = None, workers: int | None = None
+) -> LocalBackend | DaskBackend:
+    """A backend by name.
+
+    Parameters
+    ----------
+    name : {"local", "dask"}
+        This machine's threads, or dask.distributed.
+    scheduler : str, optional
+        The Dask scheduler's address (only with ``"dask"``; default a LocalCluster).
+    workers : int, optional
+        Threads of the local backend.
+
+    Returns
+    -------
+    LocalBackend or DaskBackend
+        Close it with ``close()`` when done.
+    """
+    arguments.choice("name", name, BACKENDS)
     if name == "local":
         if scheduler is not None:
-            raise TolallocError("--scheduler needs --backend dask", key="--scheduler")
+            raise ParameterError("scheduler", "a scheduler needs the dask backend")
         return LocalBackend(workers)
     return DaskBackend(scheduler)
+
+
+def check_backend(backend, parameter: str = "backend"):
+    """``backend`` if it maps tasks like the backends here (``map`` and ``close``)."""
+    if not (callable(getattr(backend, "map", None)) and callable(getattr(backend, "close", None))):
+        raise ParameterError(
+            parameter, f"expected a LocalBackend or DaskBackend, got {type(backend).__name__}"
+        )
+    return backend

@@ -1,40 +1,105 @@
-"""Evaluating given machines: error vectors in drawing units to image errors."""
+"""Evaluating given machines: error vectors in drawing units to image errors.
+
+Memory is bounded in the number of machines: :func:`evaluate_blocks` takes
+the machines a block at a time (from a DataFrame or from :func:`iter_errors`,
+which reads the errors CSV in chunks) and yields one DataFrame per block;
+:func:`write_blocks` streams them out as CSV or as one JSON array.
+"""
 
 from __future__ import annotations
 
+import json
+from collections.abc import Iterable, Iterator
+from typing import TYPE_CHECKING, TextIO
+
 import numpy as np
 import pandas as pd
+from numpy.typing import ArrayLike
 
+from tolalloc import arguments
+from tolalloc.errors import ParameterError, StudyError
 from tolalloc.study.csvio import read_numeric_csv
 
+if TYPE_CHECKING:
+    from tolalloc.study.loader import Study
 
-def evaluate(study, errors: pd.DataFrame, points=None) -> pd.DataFrame:
+#: Machines per block: 2048 machines at the paper's 121 points is about 14 MB of output.
+BLOCK = 2048
+COLUMNS = ("row", "x_mm", "y_mm", "err_x_mm", "err_y_mm", "err_x_px", "err_y_px")
+
+
+def evaluate(study: Study, errors: pd.DataFrame, points: ArrayLike | None = None) -> pd.DataFrame:
     """Exact image error of each machine at each point.
 
     Parameters
     ----------
     study : Study
+        The loaded study (:func:`tolalloc.load_study`).
     errors : DataFrame
         One row per machine, columns named by source, values in the study's
-        drawing units; absent columns are zero.
+        drawing units (um, arcsec); absent columns are zero.
     points : array_like, shape (m, 2), optional
-        Object points in mm; default the study's field.
+        Object points in mm; default the study's field. Checked like ``[field]``:
+        below the camera and scanned within the rail's travel.
 
     Returns
     -------
     DataFrame
         ``row`` (machine, counted from 1), ``x_mm``, ``y_mm``, ``err_x_mm``
         (object mm along the scan), ``err_y_mm`` (image-plane mm),
-        ``err_x_px``, ``err_y_px``.
+        ``err_x_px``, ``err_y_px``; ``n m`` rows, machine by machine.
     """
-    points = study.field_mm if points is None else np.asarray(points, dtype=float)
-    values = errors.reindex(columns=study.sources, fill_value=0.0).to_numpy(dtype=float)
+    return pd.concat(list(evaluate_blocks(study, errors, points)), ignore_index=True)
+
+
+def evaluate_blocks(
+    study: Study,
+    errors: pd.DataFrame | Iterable[pd.DataFrame],
+    points: ArrayLike | None = None,
+    block: int = BLOCK,
+) -> Iterator[pd.DataFrame]:
+    """:func:`evaluate`, a block of machines at a time (memory bounded in machines).
+
+    Parameters
+    ----------
+    study : Study
+        The loaded study.
+    errors : DataFrame or iterable of DataFrame
+        The machines (as in :func:`evaluate`), or chunks of them in order,
+        such as :func:`iter_errors` yields.
+    points : array_like, shape (m, 2), optional
+        Object points in mm; default the study's field.
+    block : int
+        Machines per yielded block (>= 1); a chunk larger than this is split.
+
+    Yields
+    ------
+    DataFrame
+        The columns of :func:`evaluate` for up to ``block`` machines, ``row``
+        counting on across blocks.
+    """
+    arguments.study(study)
+    block = arguments.positive_int("block", block)
+    points = study.field_mm if points is None else check_points(study, points)
+    chunks = [errors] if isinstance(errors, pd.DataFrame) else errors
+    first = 1
+    for chunk in chunks:
+        values = _error_values(study, chunk)
+        for start in range(0, len(values), block):
+            part = values[start : start + block]
+            yield _block(study, part, points, first)
+            first += len(part)
+    if first == 1:
+        raise ParameterError("errors", "expected at least one machine (row)")
+
+
+def _block(study, values, points, first) -> pd.DataFrame:
     ex, ey = study.model.image_error(values * study.scale, points)
     px, py = study.camera.to_pixels(ex, ey)
     n, m = ex.shape
     return pd.DataFrame(
         {
-            "row": np.repeat(np.arange(1, n + 1), m),
+            "row": np.repeat(np.arange(first, first + n), m),
             "x_mm": np.tile(points[:, 0], n),
             "y_mm": np.tile(points[:, 1], n),
             "err_x_mm": ex.ravel(),
@@ -45,12 +110,168 @@ def evaluate(study, errors: pd.DataFrame, points=None) -> pd.DataFrame:
     )
 
 
+def _error_values(study, errors) -> np.ndarray:
+    """The machines' error vectors ``(n, S)``; an unknown column is a typo, not a zero."""
+    if not isinstance(errors, pd.DataFrame):
+        raise ParameterError("errors", f"expected a DataFrame, got {type(errors).__name__}")
+    unknown = [str(c) for c in errors.columns if c not in study.sources]
+    if unknown:
+        raise ParameterError("errors", f"unknown source column {unknown[0]!r}")
+    try:
+        values = errors.reindex(columns=study.sources, fill_value=0.0).to_numpy(dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError("errors", "expected numbers in every column") from None
+    if not np.all(np.isfinite(values)):
+        raise ParameterError("errors", "expected finite numbers (no NaN or inf)")
+    return values
+
+
+def check_points(study: Study, points: ArrayLike, path: str | None = None) -> np.ndarray:
+    """Object points checked as the loader checks ``[field]``.
+
+    Parameters
+    ----------
+    study : Study
+        The loaded study.
+    points : array_like, shape (m, 2)
+        Object points, mm.
+    path : str, optional
+        The file they came from: a fault is then a StudyError naming it.
+
+    Returns
+    -------
+    ndarray, shape (m, 2)
+        The points, as floats.
+
+    Raises
+    ------
+    ParameterError or StudyError
+        A point nearer than the focal length to the camera, or scanned at a
+        rail position outside the rail's travel.
+    """
+    P = arguments.points("points", points)
+    q, _, z_c = study.model.camera_points(np.zeros((1, len(study.sources))), P)
+    f = study.camera.focal_length_mm
+    rail = study.chain.rail_joint
+    lo, hi = rail.travel_mm
+    message = None
+    if np.any(z_c + f >= 0):
+        message = f"every point must lie more than the focal length ({f} mm) below the camera"
+    elif q.min() < lo or q.max() > hi:
+        i = int(np.argmax((q[0] < lo) | (q[0] > hi)))
+        message = (
+            f"point {i + 1} ({P[i, 0]:g}, {P[i, 1]:g}) mm is scanned at rail position "
+            f"{q[0, i]:g} mm, outside the travel [{lo:g}, {hi:g}] of {rail.name}"
+        )
+    if message is None:
+        return P
+    if path is not None:
+        raise StudyError(message, path)
+    raise ParameterError("points", message)
+
+
 def read_errors(study, path) -> pd.DataFrame:
     """Machines' error vectors from a CSV with columns named by source."""
     return read_numeric_csv(path, study.sources)
 
 
-def read_points(path) -> np.ndarray:
-    """Object points ``(m, 2)`` from a CSV with columns ``x_mm``, ``y_mm``."""
+def iter_errors(study: Study, path, chunk: int = BLOCK) -> Iterator[pd.DataFrame]:
+    """Machines' error vectors from a CSV, ``chunk`` rows at a time.
+
+    Checked as :func:`read_errors` checks the whole file, with the same
+    messages (file, data row counted from 1 over the whole file, column).
+
+    Yields
+    ------
+    DataFrame
+        Up to ``chunk`` machines, columns named by source, floats.
+
+    Raises
+    ------
+    StudyError
+        Unreadable file, unknown column, no data rows, or a cell that is not
+        a finite number.
+    """
+    chunk = arguments.positive_int("chunk", chunk)
+    path = str(path)
+    allowed = list(study.sources)
+    opts = dict(dtype=str, skipinitialspace=True, keep_default_na=False, chunksize=chunk)
+    reader = _csv_call(path, lambda: pd.read_csv(path, **opts))
+    first = 0
+    with reader:
+        while True:
+            df = _csv_call(path, lambda: next(reader, None))
+            if df is None:
+                break
+            df.columns = [c.strip() for c in df.columns]
+            if first == 0:
+                for col in df.columns:
+                    if col not in allowed:
+                        raise StudyError(
+                            f"unknown column; expected some of {_short(allowed)}", path, col
+                        )
+            yield df.apply(lambda col: _numbers(col, path, first))
+            first += len(df)
+    if first == 0:
+        raise StudyError("no data rows", path)
+
+
+def _csv_call(path, call):
+    """``call()``, pandas' reading errors as the StudyError :func:`read_errors` raises."""
+    try:
+        return call()
+    except FileNotFoundError:
+        raise StudyError("file not found", path) from None
+    except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
+        raise StudyError(f"not a readable CSV file ({exc})", path) from None
+
+
+def _numbers(col: pd.Series, path: str, first: int) -> pd.Series:
+    text = col.str.strip()
+    values = pd.to_numeric(text, errors="coerce")
+    bad = ~np.isfinite(values.to_numpy(dtype=float))
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise StudyError(
+            f"row {first + i + 1}: expected a finite number, got {col.iloc[i]!r}", path, col.name
+        )
+    return values.astype(float)
+
+
+def _short(names) -> str:
+    return ", ".join(names[:6]) + (f", ... ({len(names)} in all)" if len(names) > 6 else "")
+
+
+def write_blocks(blocks: Iterable[pd.DataFrame], stream: TextIO, as_json: bool = False) -> None:
+    """Write evaluated blocks as one CSV (header once) or one JSON array of records.
+
+    Parameters
+    ----------
+    blocks : iterable of DataFrame
+        What :func:`evaluate_blocks` yields.
+    stream : text file
+        Where to write (``sys.stdout``); written block by block.
+    as_json : bool
+        A JSON array of ``{column: value}`` records instead of CSV.
+    """
+    stream.write("[" if as_json else "")
+    header = True
+    for df in blocks:
+        if as_json:
+            records = df.to_dict(orient="records")
+            text = ",\n".join(json.dumps(r, allow_nan=False) for r in records)
+            stream.write(("\n" if header else ",\n") + text)
+        else:
+            df.to_csv(stream, index=False, header=header, float_format="%.9g")
+        header = False
+    stream.write("\n]\n" if as_json else "")
+
+
+def read_points(path, study: Study | None = None) -> np.ndarray:
+    """Object points ``(m, 2)`` from a CSV with columns ``x_mm``, ``y_mm``.
+
+    With ``study``, checked as ``[field]`` is (:func:`check_points`), naming the file.
+    """
     df = read_numeric_csv(path, ("x_mm", "y_mm"), required=("x_mm", "y_mm"))
-    return df[["x_mm", "y_mm"]].to_numpy()
+    points = df[["x_mm", "y_mm"]].to_numpy()
+    return points if study is None else check_points(study, points, str(path))

@@ -1,21 +1,140 @@
-"""Each source's first-order description: mean, half-band and spread, drawing units.
+"""Each source's first-order description: its distribution, mean, half-band and
+spread in drawing units, and the measured rail tables' shift of every field point.
 
 The one place the stacks, the allocation surrogate and the report take a
-source's moments from, so that the three cannot disagree.
+source's moments from, so that the three cannot disagree. Means and standard
+deviations are those of the distribution the Monte Carlo draws from (scipy's
+frozen distribution), not the ones the study states: a shifted truncated
+normal's mean lies between its band's centre and ``centre + shift``.
 """
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
+from scipy import stats
 
-from tolalloc.analysis.sampling import standard_deviation
+from tolalloc.analysis.sensitivity import jacobian_px
+from tolalloc.study.types import Tolerance
 
 
-def source_bands(study):
-    """Per source: mean, half-band and standard deviation, drawing units, shape (S,) each."""
-    mean, half, sigma = (np.zeros(len(study.sources)) for _ in range(3))
+def frozen_distribution(tol: Tolerance):
+    """The scipy.stats distribution of a source's value, drawing units.
+
+    ``shift`` moves the process: uniform, triangular and normal move whole; a
+    truncated normal's parent moves and is then cut at the band's limits.
+    """
+    lo, hi, mean = tol.lower, tol.upper, tol.process_mean
+    if tol.distribution == "uniform":
+        return stats.uniform(loc=lo + tol.shift, scale=hi - lo)
+    if tol.distribution == "triangular":
+        return stats.triang(c=0.5, loc=lo + tol.shift, scale=hi - lo)
+    sigma = tol.half_width / tol.coverage
+    if tol.distribution == "normal":
+        return stats.norm(loc=mean, scale=sigma)
+    return stats.truncnorm(a=(lo - mean) / sigma, b=(hi - mean) / sigma, loc=mean, scale=sigma)
+
+
+def mean_and_std(tol: Tolerance) -> tuple[float, float]:
+    """Actual mean and standard deviation of a source's value, drawing units.
+
+    Profiles: the mean is the band's centre (a table's measured values come from
+    :func:`rail_table_shift_px`); the spread is that of the curve at one rail
+    position.
+    """
+    if not tol.random:
+        return tol.centre, 0.0
+    if tol.profile == "periodic":
+        return tol.centre, tol.half_width / np.sqrt(6.0)  # E[A^2] E[sin^2] = t^2/3 * 1/2
+    if tol.profile == "polynomial":
+        # |value - centre| <= A t with A uniform: sqrt(E[A^2] t^2) bounds the spread.
+        return tol.centre, tol.half_width / np.sqrt(3.0)
+    dist = frozen_distribution(tol)
+    return float(dist.mean()), float(dist.std())
+
+
+def standard_deviation(tol: Tolerance) -> float:
+    """Standard deviation of a source's value (drawing units); see :func:`mean_and_std`."""
+    return mean_and_std(tol)[1]
+
+
+class SourceBands(NamedTuple):
+    """Per-source first-order description, each of shape (S,), drawing units.
+
+    Attributes
+    ----------
+    mean : ndarray
+        Actual mean of the value (zero where the study names no band).
+    half : ndarray
+        Half-width of the band.
+    sigma : ndarray
+        Standard deviation of the value.
+    centre : ndarray
+        Centre of the worst-case range ``centre +- half``: the mean, but for a
+        truncated normal, which never leaves its band, the band's centre.
+    """
+
+    mean: np.ndarray
+    half: np.ndarray
+    sigma: np.ndarray
+    centre: np.ndarray
+
+
+def source_bands(study) -> SourceBands:
+    """Mean, half-band, standard deviation and worst-case centre of every source.
+
+    Parameters
+    ----------
+    study : Study
+
+    Returns
+    -------
+    SourceBands
+        Arrays of shape (S,) in the study's source order, drawing units.
+    """
+    mean, half, sigma, centre = (np.zeros(len(study.sources)) for _ in range(4))
     for i, name in enumerate(study.sources):
         tol = study.tolerances.get(name)
-        if tol is not None:
-            mean[i], half[i], sigma[i] = tol.mean, tol.half_width, standard_deviation(tol)
-    return mean, half, sigma
+        if tol is None:
+            continue
+        mean[i], sigma[i] = mean_and_std(tol)
+        half[i] = tol.half_width
+        truncated = tol.random and tol.distribution == "truncnormal" and tol.profile == "constant"
+        centre[i] = tol.centre if truncated else mean[i]
+    return SourceBands(mean, half, sigma, centre)
+
+
+def scan_positions(study, points=None) -> np.ndarray:
+    """Rail position (mm) at which each point is scanned on the ideal machine, shape (m,)."""
+    points = study.field_mm if points is None else points
+    q, _, _ = study.model.camera_points(np.zeros((1, len(study.sources))), points)
+    return q[0]
+
+
+def rail_table_shift_px(study, points=None) -> np.ndarray:
+    """First-order image shift (pixels) that the measured rail tables give each point.
+
+    A ``table`` profile is a known function of rail position: at each point it
+    acts as a constant error equal to the table's value where that point is
+    scanned, times the point's sensitivity to that source.
+
+    Parameters
+    ----------
+    study : Study
+    points : ndarray, shape (m, 2), optional
+        Object points ``(x, y)`` in mm; the study's field by default.
+
+    Returns
+    -------
+    ndarray, shape (2, m)
+        x and y shift in pixels (zero when the study has no table).
+    """
+    J = jacobian_px(study, points)
+    q = scan_positions(study, points)
+    values = np.zeros((len(study.sources), len(q)))
+    for i, name in enumerate(study.sources):
+        tol = study.tolerances.get(name)
+        if tol is not None and tol.profile == "table":
+            values[i] = np.interp(q, tol.table[:, 0], tol.table[:, 1])
+    return np.einsum("dms,sm->dm", J, values)

@@ -10,17 +10,26 @@ from __future__ import annotations
 
 import time
 import warnings
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Literal
 
 import numpy as np
 import pandas as pd
 from SALib.analyze import sobol as salib_analyze
 from SALib.sample import sobol as salib_sample
 
-from tolalloc.analysis.backends import LocalBackend
+from tolalloc import arguments
+from tolalloc.analysis.backends import LocalBackend, check_backend
 from tolalloc.analysis.montecarlo import BLOCK_SIZE, pixel_errors
 from tolalloc.analysis.sampling import InputSpace, space_for
-from tolalloc.errors import TolallocError
+from tolalloc.errors import ParameterError, StudyError, TolallocError
 from tolalloc.jsonable import records
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from tolalloc.analysis.backends import DaskBackend
+    from tolalloc.study.loader import Study
 
 OUTPUTS = {
     "x": "worst |x error| over the field, px",
@@ -32,16 +41,19 @@ RESAMPLES = 100
 CONF_LEVEL = 0.95
 
 
-def check_power_of_two(n) -> int:
-    if isinstance(n, bool) or not isinstance(n, int | np.integer) or n < 2 or n & (n - 1):
-        raise TolallocError(
-            f"Sobol sampling needs a power of two for N (e.g. 1024, 4096), got {n!r}",
-            key="--samples",
-        )
-    return int(n)
+def check_power_of_two(n, parameter: str) -> int:
+    """``n`` as an int if it is a power of two >= 2, else a ParameterError naming ``parameter``."""
+    return arguments.power_of_two(parameter, n)
 
 
-def sobol_indices(names, groups, model, n, seed=0, second_order=False):
+def sobol_indices(
+    names: Sequence[str],
+    groups: Sequence[str] | None,
+    model: Callable[[np.ndarray], dict],
+    n: int,
+    seed: int = 0,
+    second_order: bool = False,
+) -> tuple[dict, dict]:
     """Sobol indices of ``model`` over the unit hypercube (SALib sample and analyze).
 
     Parameters
@@ -54,6 +66,10 @@ def sobol_indices(names, groups, model, n, seed=0, second_order=False):
         ``model(u)`` maps unit samples (k, D) to a dict of outputs, each (k,).
     n : int
         SALib's base sample size N, a power of two.
+    seed : int
+        Seed of the Sobol sequence's scrambling and of the bootstrap.
+    second_order : bool
+        Also the second-order indices (the model runs N (2D + 2) points, not N (D + 2)).
 
     Returns
     -------
@@ -63,7 +79,7 @@ def sobol_indices(names, groups, model, n, seed=0, second_order=False):
     timing : dict
         Seconds spent sampling, evaluating the model and analysing.
     """
-    n = check_power_of_two(n)
+    n = check_power_of_two(n, "n")
     problem = {"num_vars": len(names), "names": list(names), "bounds": [[0.0, 1.0]] * len(names)}
     if groups is not None and len(set(groups)) < len(groups):
         problem["groups"] = list(groups)
@@ -97,7 +113,7 @@ def _unique(items):
     return list(dict.fromkeys(items))
 
 
-def model_task(study, point_index, u):
+def model_task(study: Study, point_index: int | None, u: np.ndarray) -> np.ndarray:
     """Outputs (k, n_outputs) of unit samples ``u``, as a backend runs it."""
     err = pixel_errors(study, space_for(study).map(u))  # (2, k, m)
     if point_index is not None:
@@ -108,7 +124,11 @@ def model_task(study, point_index, u):
     return np.vstack([worst, combined[None]])
 
 
-def study_model(study, point=None, backend=None):
+def study_model(
+    study: Study,
+    point: tuple[float, float] | None = None,
+    backend: LocalBackend | DaskBackend | None = None,
+) -> Callable[[np.ndarray], dict]:
     """Unit samples to the study's outputs, evaluated block by block on ``backend``."""
     backend = LocalBackend() if backend is None else backend
     point_index = None if point is None else _nearest_point(study, point)
@@ -123,65 +143,125 @@ def study_model(study, point=None, backend=None):
 
 
 def _nearest_point(study, point):
-    d = np.hypot(*(study.field_mm - np.asarray(point, dtype=float)).T)
+    try:
+        p = np.asarray(point, dtype=float)
+    except (TypeError, ValueError):
+        p = np.array([np.nan])
+    if p.shape != (2,) or not np.all(np.isfinite(p)):
+        raise ParameterError("point", f"expected (x_mm, y_mm), got {point!r}")
+    d = np.hypot(*(study.field_mm - p).T)
     i = int(np.argmin(d))
     if d[i] > 1e-9:
-        raise TolallocError(
-            f"point {tuple(point)} is not a field point of the study", key="--point"
-        )
+        raise ParameterError("point", f"{tuple(point)} is not a field point of the study")
     return i
 
 
-def joint_groups(study, space: InputSpace):
+def joint_groups(study: Study, space: InputSpace) -> list[str]:
     joint_of = {s: j.name for j in study.chain.joints for s in j.sources}
     return [joint_of[g] for g in space.groups]
 
 
 def sobol(
-    study,
-    samples=4096,
-    seed=0,
-    groups="source",
-    second_order=False,
-    point=None,
-    workers=None,
-    backend=None,
-):
+    study: Study,
+    samples: int = 4096,
+    seed: int = 0,
+    groups: Literal["source", "joint"] = "source",
+    second_order: bool = False,
+    point: tuple[float, float] | None = None,
+    workers: int | None = None,
+    backend: LocalBackend | DaskBackend | None = None,
+) -> SobolResult:
     """Sobol indices of the study's worst-over-field errors (or at one ``point``).
 
     Parameters
     ----------
+    study : Study
+        The loaded study (:func:`tolalloc.load_study`).
     samples : int
         SALib's N, a power of two; the model runs N (G + 2) machines for G
         groups, N (2G + 2) with ``second_order``.
+    seed : int
+        Random seed (>= 0) of the scrambled Sobol sequence and the bootstrap.
     groups : {"source", "joint"}
         Rank sources (a profile's coefficients together) or whole joints.
+    second_order : bool
+        Also the second-order indices.
     point : (float, float), optional
         A field point (mm): rank the signed x and y errors there instead.
+    workers : int, optional
+        Threads of the default LocalBackend (default: the machine's cores).
     backend : LocalBackend or DaskBackend, optional
         Where the model runs (default: ``workers`` threads here); same numbers.
 
     Returns
     -------
     SobolResult
+        S1 and ST (with second order, S2) per output and source or joint, with
+        their bootstrap intervals.
+
+    Raises
+    ------
+    ParameterError
+        An argument out of range (named by the error's ``parameter``).
+    StudyError
+        The study has no tolerance to vary.
+    TolallocError
+        An output does not vary over the bands (nothing to rank).
     """
-    if groups not in ("source", "joint"):
-        raise TolallocError(f"expected 'source' or 'joint', got {groups!r}", key="--groups")
+    arguments.study(study)
+    samples = check_power_of_two(samples, "samples")
+    seed = arguments.seed("seed", seed)
+    arguments.choice("groups", groups, ("source", "joint"))
+    second_order = arguments.flag("second_order", second_order)
+    backend = LocalBackend(workers) if backend is None else check_backend(backend)
     space = InputSpace(study)
     if space.dimension == 0:
-        raise TolallocError("the study has no tolerances to vary", str(study.path), "[tolerances]")
+        raise StudyError("the study has no tolerances to vary", str(study.path), "[tolerances]")
+    if point is not None:
+        _nearest_point(study, point)  # before any model run
     group_names = space.groups if groups == "source" else joint_groups(study, space)
     t = time.perf_counter()
-    model = study_model(study, point, LocalBackend(workers) if backend is None else backend)
+    model = study_model(study, point, backend)
     indices, timing = sobol_indices(space.names, group_names, model, samples, seed, second_order)
     timing["total_s"] = time.perf_counter() - t
     return SobolResult(study, indices, samples, seed, groups, second_order, point, timing)
 
 
 class SobolResult:
-    """Sobol indices per output; ``to_pandas()`` for the table, ``plot()`` for bars."""
+    """Sobol indices per output; ``to_pandas()`` for the table, ``plot()`` for bars.
 
-    def __init__(self, study, indices, samples, seed, groups, second_order, point, timing):
+    Parameters
+    ----------
+    study : Study
+        The study ranked.
+    indices : dict
+        Per output (``"x"``, ``"y"``, ``"combined"``; at a point ``"x"``, ``"y"``),
+        SALib's result and ``names``, as :func:`sobol_indices` returns them.
+    samples : int
+        SALib's N.
+    seed : int
+        The run's seed.
+    groups : {"source", "joint"}
+        What was ranked.
+    second_order : bool
+        Whether ``indices`` hold second-order indices.
+    point : (float, float) or None
+        The field point ranked, or None for the worst over the field.
+    timing : dict
+        Seconds: ``sample_s``, ``model_s``, ``analyze_s``, ``total_s``.
+    """
+
+    def __init__(
+        self,
+        study: Study,
+        indices: dict,
+        samples: int,
+        seed: int,
+        groups: str,
+        second_order: bool,
+        point: tuple[float, float] | None,
+        timing: dict,
+    ):
         self.study, self.indices, self.samples, self.seed = study, indices, samples, seed
         self.groups, self.second_order, self.point, self.timing = (
             groups,
@@ -253,7 +333,19 @@ class SobolResult:
             out["second_order"] = records(self.second_order_to_pandas())
         return out
 
-    def plot(self, top=12):
+    def plot(self, top: int = 12) -> Figure:
+        """Bars of S1 and ST with their intervals, per output.
+
+        Parameters
+        ----------
+        top : int
+            The sources (or joints) shown per output, largest ST first.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+            Drawn by :func:`tolalloc.report.plots.plot_sobol`.
+        """
         from tolalloc.report.plots import plot_sobol
 
         return plot_sobol(self, top)

@@ -3,12 +3,25 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import pandas as pd
 from scipy import stats as sps
 
-from tolalloc.analysis.stacks import stacks
 from tolalloc.analysis.streaming import quantile
+
+if TYPE_CHECKING:
+    from matplotlib.figure import Figure
+
+    from tolalloc.analysis.montecarlo import BlockStats
+    from tolalloc.study.loader import Study
+
+
+def _finite(value):
+    """An unset budget (``inf``) and what follows from it, as JSON's null."""
+    return None if value is None or not np.isfinite(value) else value
+
 
 QUANTILES = {"p50": 0.50, "p95": 0.95, "p99": 0.99, "p99_73": 0.9973}
 CONFIDENCE = 0.95
@@ -32,9 +45,29 @@ class SimulationResult:
         worst |error| over the field, pixels.
     mean_px, std_px : ndarray, shape (m, 2)
         Per field point, the mean and standard deviation of the error (x, y px).
+    stacks : dict
+        ``wc_px``, ``rss_px``, ``bender_px``: the first-order stacks at their
+        worst field point, arrays of shape (2,) (x, y px).
+
+    Parameters
+    ----------
+    study : Study
+        The study simulated.
+    seed : int
+        The run's seed.
+    stats : BlockStats
+        The merged statistics of every block
+        (:class:`~tolalloc.analysis.montecarlo.BlockStats`).
+    stacks : dict
+        The first-order stacks, as the attribute (computed by the analysis,
+        :func:`tolalloc.analysis.stacks.stacks`: a result only holds results).
+    auto : bool
+        Whether the run length was chosen by convergence (``samples="auto"``).
     """
 
-    def __init__(self, study, seed, stats, auto=False):
+    def __init__(
+        self, study: Study, seed: int, stats: BlockStats, stacks: dict, auto: bool = False
+    ):
         self.study, self.seed, self.auto = study, seed, auto
         self.samples = stats.n
         self.within = stats.within
@@ -45,7 +78,14 @@ class SimulationResult:
             d: {k: quantile(stats.hist[i], q) for k, q in QUANTILES.items()} | {"max": stats.max[i]}
             for i, d in enumerate("xy")
         }
-        self.stacks = {k: v.max(axis=1) for k, v in stacks(study).items()}
+        self.stacks = {k: np.asarray(v, dtype=float) for k, v in stacks.items()}
+        self.lengths = stats.lengths  # Moments per measurand (um), or None
+        self.length_quantiles = None
+        if stats.lengths is not None:
+            h = stats.hist[2]
+            self.length_quantiles = {k: quantile(h, q) for k, q in QUANTILES.items()} | {
+                "max": stats.max[2]
+            }
 
     @property
     def yield_(self) -> float:
@@ -59,6 +99,36 @@ class SimulationResult:
     @property
     def ppm_out(self) -> float:
         return 1e6 * (1.0 - self.yield_)
+
+    @property
+    def calibration(self) -> str:
+        """The calibration judged: ``none``, ``affine``, ``polynomial:3``, ..."""
+        cal = self.study.calibration
+        return f"{cal.model}:{cal.degree}" if cal.model == "polynomial" else cal.model
+
+    def lengths_to_dict(self) -> dict | None:
+        """Per measured length: name, nominal (mm), mean, std and RSS stack of its change (um).
+
+        With ``worst``, the quantiles of each machine's worst |change| (um), and
+        ``budget_um`` (None when not set). None for a study without measurands.
+        """
+        if self.lengths is None:
+            return None
+        cal = self.study.calibration
+        rss = self.stacks.get("length_rss_um", np.full(len(cal.measurands), np.nan))
+        per = [
+            {
+                "name": m.name,
+                "length_mm": m.length_mm,
+                "mean_um": float(self.lengths.mean[i]),
+                "std_um": float(self.lengths.std[i]),
+                "rss_um": float(rss[i]),
+            }
+            for i, m in enumerate(cal.measurands)
+        ]
+        budget = self.study.budget.length_um
+        worst = {k: float(v) for k, v in self.length_quantiles.items()}
+        return {"measurands": per, "worst": worst, "budget_um": _finite(budget)}
 
     @property
     def budget_px(self) -> dict:
@@ -76,14 +146,27 @@ class SimulationResult:
         return out
 
     def direction(self, d: str) -> dict:
+        """Every statistic of one image direction, as ``--json`` prints it.
+
+        Parameters
+        ----------
+        d : {"x", "y"}
+            The image direction.
+
+        Returns
+        -------
+        dict
+            ``p50, p95, p99, p99_73, max`` (px), ``wc_px``, ``rss_px``,
+            ``bender_px``, ``cpk`` (None where a point does not vary) and ``budget_px``.
+        """
         i = "xy".index(d)
         q = self.quantiles[d]
         return {k: float(v) for k, v in q.items()} | {
             "wc_px": float(self.stacks["wc_px"][i]),
             "rss_px": float(self.stacks["rss_px"][i]),
             "bender_px": float(self.stacks["bender_px"][i]),
-            "cpk": self.cpk[d],
-            "budget_px": self.budget_px[d],
+            "cpk": _finite(self.cpk[d]),
+            "budget_px": _finite(self.budget_px[d]),
         }
 
     def to_dict(self) -> dict:
@@ -97,7 +180,13 @@ class SimulationResult:
             "ppm_out": self.ppm_out,
             "x": self.direction("x"),
             "y": self.direction("y"),
-        }
+        } | self._calibrated_keys()
+
+    def _calibrated_keys(self) -> dict:
+        # Uncalibrated studies print exactly today's keys.
+        if self.study.calibration.model == "none" and self.lengths is None:
+            return {}
+        return {"calibration": self.calibration, "lengths": self.lengths_to_dict()}
 
     def to_pandas(self) -> pd.DataFrame:
         """One row per image direction; every column in pixels but ``cpk``."""
@@ -125,8 +214,14 @@ class SimulationResult:
             }
         )
 
-    def plot(self):
-        """Histograms of the worst error per direction and the distortion field."""
+    def plot(self) -> Figure:
+        """Histograms of the worst error per direction and the distortion field.
+
+        Returns
+        -------
+        matplotlib.figure.Figure
+            Drawn by :func:`tolalloc.report.plots.plot_simulation`.
+        """
         from tolalloc.report.plots import plot_simulation
 
         return plot_simulation(self)

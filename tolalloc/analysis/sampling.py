@@ -12,34 +12,13 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import stats
 
+from tolalloc.analysis.moments import frozen_distribution, standard_deviation
 from tolalloc.model.profiles import RailProfiles, scaled_legendre
-from tolalloc.study.tolerances import Tolerance
+from tolalloc.study.types import Tolerance
 
-
-def frozen_distribution(tol: Tolerance):
-    """The scipy.stats distribution of a source's value, in drawing units."""
-    lo, hi, mean = tol.lower, tol.upper, tol.mean
-    if tol.distribution == "uniform":
-        return stats.uniform(loc=lo + tol.shift, scale=hi - lo)
-    if tol.distribution == "triangular":
-        return stats.triang(c=0.5, loc=lo + tol.shift, scale=hi - lo)
-    sigma = tol.half_width / tol.coverage
-    if tol.distribution == "normal":
-        return stats.norm(loc=mean, scale=sigma)
-    return stats.truncnorm(a=(lo - mean) / sigma, b=(hi - mean) / sigma, loc=mean, scale=sigma)
-
-
-def standard_deviation(tol: Tolerance) -> float:
-    """Standard deviation of a source's value (drawing units), profiles by their band."""
-    if not tol.random:
-        return 0.0
-    if tol.profile == "periodic":
-        return tol.half_width / np.sqrt(6.0)  # E[A^2] E[sin^2] = t^2/3 * 1/2
-    if tol.profile == "polynomial":
-        return tol.half_width / np.sqrt(3.0)  # |value| <= A t with A uniform: a bound
-    return float(frozen_distribution(tol).std())
+# standard_deviation is re-exported for callers that still import it from here.
+__all__ = ["InputSpace", "Machines", "frozen_distribution", "space_for", "standard_deviation"]
 
 
 @dataclass
@@ -122,10 +101,10 @@ class InputSpace:
     def _values(tol: Tolerance, dist, u, col, n):
         """Per machine: the value (drawing units) or the profile's coefficients."""
         if not tol.random:
-            return np.full(n, tol.mean)
+            return np.full(n, tol.centre)
         if tol.profile == "polynomial":
             shape = 2.0 * u[:, col + 1 : col + 1 + tol.degree].T - 1.0
-            return scaled_legendre(shape, tol.half_width * u[:, col], tol.mean)
+            return scaled_legendre(shape, tol.half_width * u[:, col], tol.centre)
         if tol.profile == "periodic":
             return tol.half_width * u[:, col], 2.0 * np.pi * u[:, col + 1]
         return dist.ppf(u[:, col])
@@ -136,7 +115,7 @@ class InputSpace:
             rail.add_polynomial(component, values * scale)
         elif tol.profile == "periodic":
             amplitude, phase = values
-            rail.add_constant(component, tol.mean * scale)
+            rail.add_constant(component, tol.centre * scale)
             rail.add_periodic(component, amplitude * scale, phase, tol.period_mm)
         else:
             rail.add_constant(component, values * scale)

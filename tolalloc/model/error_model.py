@@ -16,6 +16,7 @@ import numpy as np
 
 from tolalloc.model.camera import LineScanCamera
 from tolalloc.model.chain import Chain
+from tolalloc.model.kernel_inputs import ChainFrames, Imaging
 from tolalloc.model.profiles import RailProfiles
 from tolalloc.model.transforms import generator_action, invert, rotate_xyz
 
@@ -24,6 +25,9 @@ from tolalloc.model.transforms import generator_action, invert, rotate_xyz
 #: superlinearly even where a steep pitch profile tilts the slope by percent.
 #: The count is fixed so that results never depend on the batch.
 NEWTON_STEPS = 4
+#: Most evaluations of the rail per point in the kernel, which stops each point
+#: once it has converged (three or four evaluations on the paper's rail).
+MAX_PASSES = 8
 
 
 def _as_points(points):
@@ -120,43 +124,43 @@ class ErrorModel:
         v = rail_frame(q)
         return q, camera(v, 1), camera(v, 2)
 
-    def _kernel_arguments(self, points, x_ideal, y_ideal):
-        """The arguments both kernels start with: chain, points, camera, ideal image."""
+    def _kernel_inputs(self, points, x_ideal, y_ideal) -> tuple[ChainFrames, Imaging]:
+        """What both kernels read besides the errors: the chain's frames and the imaging."""
         chain = self.chain
         offsets = np.array([j.offset_mm for j in chain.joints] + [(0.0, 0.0, 0.0)], dtype=float)
-        rail = [j.prismatic for j in chain.joints].index(True)
-        P = np.atleast_2d(np.asarray(points, dtype=float))
-        cam = self.camera
-        return (
-            offsets,
-            len(chain.object),
-            rail,
-            np.ascontiguousarray(P[:, 0]),
-            np.ascontiguousarray(P[:, 1]),
-            cam.focal_length_mm,
-            cam.k1,
-            x_ideal,
-            y_ideal,
-            float(self._d_nominal[0]),
-            float(self._x_origin),
+        frames = ChainFrames(
+            offsets=offsets,
+            n_object=len(chain.object),
+            rail=[j.prismatic for j in chain.joints].index(True),
         )
+        P = np.atleast_2d(np.asarray(points, dtype=float))
+        imaging = Imaging(
+            px=np.ascontiguousarray(P[:, 0]),
+            py=np.ascontiguousarray(P[:, 1]),
+            focal_length_mm=float(self.camera.focal_length_mm),
+            k1=float(self.camera.k1),
+            x_ideal=x_ideal,
+            y_ideal=y_ideal,
+            d_nominal=float(self._d_nominal[0]),
+            x_origin=float(self._x_origin),
+        )
+        return frames, imaging
 
     def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal):
         from tolalloc.model import kernels
 
         errors = np.array(errors, dtype=float, ndmin=2)
         cols = self._rail_columns
-        constant = np.ascontiguousarray(rail.constant + errors[:, cols])
+        packed = rail.packed(extra=errors[:, cols])
         errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
-        profile = (*rail.packed(), *rail.s_map())
-        args = self._kernel_arguments(points, x_ideal, y_ideal)
-        return kernels.profile_image_error(errors, *args, constant, profile, NEWTON_STEPS)
+        frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
+        return kernels.profile_image_error(errors, frames, imaging, packed, MAX_PASSES)
 
     def _kernel(self, errors, points, x_ideal, y_ideal):
         from tolalloc.model import kernels
 
         errors = np.ascontiguousarray(np.atleast_2d(errors), dtype=float)
-        return kernels.image_error(errors, *self._kernel_arguments(points, x_ideal, y_ideal))
+        return kernels.image_error(errors, *self._kernel_inputs(points, x_ideal, y_ideal))
 
     @property
     def _rail_columns(self):

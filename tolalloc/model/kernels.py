@@ -115,12 +115,15 @@ def _split(e, offsets, n_object, rail, w):
 
 
 @nb.njit(cache=True, error_model="numpy")
-def _points(M, d0, d1, d2, px, py, f, k1, x_ideal, y_ideal, d_nominal, x_origin, out_x, out_y):
+def _points(M, d0, d1, d2, img, out_x, out_y):
     """The crossing and projection of every point for one machine (1-D rows).
 
-    A separate function on 1-D rows: inside the parallel loop's body the same
+    ``img`` is the :class:`~tolalloc.model.kernel_inputs.Imaging` bundle. A
+    separate function on 1-D rows: inside the parallel loop's body the same
     code runs about 8x slower (it is not vectorised there).
     """
+    px, py, f, k1 = img.px, img.py, img.focal_length_mm, img.k1
+    x_ideal, y_ideal, d_nominal, x_origin = img.x_ideal, img.y_ideal, img.d_nominal, img.x_origin
     inv_d0 = 1.0 / d0
     m00, m01, m03 = M[0, 0], M[0, 1], M[0, 3]
     m10, m11, m13 = M[1, 0], M[1, 1], M[1, 3]
@@ -133,23 +136,22 @@ def _points(M, d0, d1, d2, px, py, f, k1, x_ideal, y_ideal, d_nominal, x_origin,
 
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
-def image_error(
-    errors, offsets, n_object, rail, px, py, f, k1, x_ideal, y_ideal, d_nominal, x_origin
-):
+def image_error(errors, chain, img):
     """Exact image error (mm) of n machines at m points.
 
     Parameters
     ----------
     errors : (n, 6 J)
         Error vectors, mm and rad, joint by joint.
-    offsets : (J + 1, 3)
-        Joint offsets, mm, and a last row of zeros.
-    px, py : (m,)
-        Object points, mm.
+    chain : ChainFrames
+        The chain's offsets and layout (:mod:`tolalloc.model.kernel_inputs`).
+    img : Imaging
+        The field points, the camera and the ideal image.
 
     Returns ``err_x`` (object mm) and ``err_y`` (image-plane mm), each (n, m).
     """
-    n, m = errors.shape[0], px.shape[0]
+    offsets, n_object, rail = chain.offsets, chain.n_object, chain.rail
+    n, m = errors.shape[0], img.px.shape[0]
     out_x = np.empty((n, m))
     out_y = np.empty((n, m))
     scratch = np.empty((n, 8, 3, 4))
@@ -161,136 +163,333 @@ def image_error(
         _compose(M, w[7], tmp)  # M = A @ B: the map at q = 0
         L = A
         sign = 1.0 if rail < n_object else -1.0  # camera-side motion enters inverted
-        _points(
-            M,
-            sign * L[0, 0],
-            sign * L[1, 0],
-            sign * L[2, 0],
-            px,
-            py,
-            f,
-            k1,
-            x_ideal,
-            y_ideal,
-            d_nominal,
-            x_origin,
-            out_x[i],
-            out_y[i],
-        )
+        _points(M, sign * L[0, 0], sign * L[1, 0], sign * L[2, 0], img, out_x[i], out_y[i])
     return out_x, out_y
 
 
-@nb.njit(cache=True, inline="always")
-def _rotate(c, s, x, y, z, inverse):
-    """``Rz @ Ry @ Rx`` (or its transpose) applied to ``(x, y, z)``; c, s: cosines, sines."""
-    if inverse:
-        x, y = c[2] * x + s[2] * y, c[2] * y - s[2] * x
-        x, z = c[1] * x - s[1] * z, c[1] * z + s[1] * x
-        y, z = c[0] * y + s[0] * z, c[0] * z - s[0] * y
-        return x, y, z
-    y, z = c[0] * y - s[0] * z, s[0] * y + c[0] * z
-    x, z = c[1] * x + s[1] * z, c[1] * z - s[1] * x
-    x, y = c[2] * x - s[2] * y, s[2] * x + c[2] * y
-    return x, y, z
+# Rows of the per-machine scratch of _profile_machine: the points' B p, rail position,
+# previous position and camera x, part value, series variable, done flag, the camera-side
+# vector at the crossing, the rail's six errors, three angles' sines and cosines, and
+# each periodic part's sin and cos of (k anchor + phase).
+_WX, _WY, _WZ, _Q, _QPREV, _FPREV, _STEP, _ACC, _S = range(9)
+_VALS, _SIN, _COS, _PER = 9, 15, 18, 21
+
+#: |angle| (rad) up to which :func:`_sincos_small` sums its series: the first omitted
+#: terms, x^9/9! and x^8/8!, are below 1e-21 of the result there, so the series is
+#: the function to rounding. Larger angles take the library's sine and cosine.
+SMALL_ANGLE = 2.0**-7
+#: |phase offset| (rad) up to which :func:`_sincos_mid` sums its series (first omitted
+#: terms x^13/13! and x^12/12!, relative 3e-20 at most).
+MID_ANGLE = 0.125
+#: The crossing solve of a point stops once its next correction is below this many
+#: rounding units of the crossing's camera x (see :func:`_profile_machine`).
+CONVERGED_ULPS = 8.0
 
 
-@nb.njit(cache=True)
-def _rail_values(i, q, const, profile, out):
-    """The rail's six errors of machine ``i`` at rail position ``q`` into ``out``.
+@nb.njit(cache=True, nogil=True, inline="always")
+def _sincos_small(x):
+    """``sin x, cos x`` for ``|x| <= SMALL_ANGLE`` (the rail's pitch, yaw and roll)."""
+    x2 = x * x
+    s = x + x * x2 * (-1.0 / 6.0 + x2 * (1.0 / 120.0 - x2 * (1.0 / 5040.0)))
+    c = 1.0 + x2 * (-0.5 + x2 * (1.0 / 24.0 - x2 * (1.0 / 720.0)))
+    return s, c
 
-    ``profile`` is :meth:`tolalloc.model.profiles.RailProfiles.packed` with the
-    travel's ``s = sa q + sb`` map appended.
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _sincos_mid(x):
+    """``sin x, cos x`` for ``|x| <= MID_ANGLE`` (a periodic error's phase offset)."""
+    x2 = x * x
+    s = x * (
+        1.0
+        + x2
+        * (
+            -1.0 / 6.0
+            + x2 * (1.0 / 120.0 + x2 * (-1.0 / 5040.0 + x2 * (1.0 / 362880.0 - x2 / 39916800.0)))
+        )
+    )
+    c = 1.0 + x2 * (
+        -0.5 + x2 * (1.0 / 24.0 + x2 * (-1.0 / 720.0 + x2 * (1.0 / 40320.0 - x2 / 3628800.0)))
+    )
+    return s, c
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _at(c, first, length, k):
+    """``c[first + k]``, or zero past ``length`` (a series' terms above its degree)."""
+    return c[first + k] if k < length else 0.0
+
+
+@nb.njit(cache=True, nogil=True)
+def _rail_part(kind, c, first, length, k0, k1, W, anchor, table, part, component):
+    """Add part ``part`` of a machine's rail errors at ``W[_Q]`` to its ``component``.
+
+    ``c[first : first + length]`` holds the part's coefficients: a series' in
+    ``s = k0 q + k1``, constant first; a periodic part's amplitude and phase,
+    wavenumber ``k0``; for a table, columns ``first ... first + length - 1`` of
+    ``table`` (2, T). The loops over the points sit in small functions that index
+    the scratch ``W`` by row (views would cost reference counting) and vectorise;
+    nothing here allocates. A series is summed by Horner's rule four coefficients
+    a loop (zeros above its degree change no bit). A periodic part is
+    ``amplitude sin(theta + x)`` with ``theta = k anchor + phase`` and
+    ``x = k (q - anchor)`` small; a point whose ``x`` exceeds :data:`MID_ANGLE`
+    takes the library sine instead.
     """
-    kinds, comps, cstart, clen, scal, coef, tx, ty, tstart, tlen, sa, sb = profile
+    if kind == 0:
+        _fill(W, _ACC, 0.0)
+        for ch in range((length + 3) // 4 - 1, -1, -1):
+            c0, c1 = _at(c, first, length, 4 * ch), _at(c, first, length, 4 * ch + 1)
+            c2, c3 = _at(c, first, length, 4 * ch + 2), _at(c, first, length, 4 * ch + 3)
+            _horner4(W, k0, k1, c0, c1, c2, c3)
+    elif kind == 1:
+        if _periodic(W, anchor, k0, c[first], part):
+            for j in range(W.shape[1]):
+                if abs(k0 * (W[_Q, j] - anchor[j])) > MID_ANGLE:
+                    W[_ACC, j] = c[first] * np.sin(k0 * W[_Q, j] + c[first + 1])
+    else:
+        x, y = table[0, first : first + length], table[1, first : first + length]
+        for j in range(W.shape[1]):
+            W[_ACC, j] = np.interp(W[_Q, j], x, y)
+    _add(W, _ACC, _VALS + component)
+
+
+@nb.njit(cache=True, nogil=True)
+def _fill(W, row, value):
+    for j in range(W.shape[1]):
+        W[row, j] = value
+
+
+@nb.njit(cache=True, nogil=True)
+def _horner4(W, sa, sb, c0, c1, c2, c3):
+    """Four Horner steps in ``s = sa q + sb``: ``acc = acc s^4 + c3 s^3 + ... + c0``."""
+    for j in range(W.shape[1]):
+        s = sa * W[_Q, j] + sb
+        W[_ACC, j] = (((W[_ACC, j] * s + c3) * s + c2) * s + c1) * s + c0
+
+
+@nb.njit(cache=True, nogil=True)
+def _periodic(W, anchor, wavenumber, amplitude, part):
+    """``acc = amplitude sin(theta + k (q - anchor))`` by the angle-sum rule and series.
+
+    ``sin theta``, ``cos theta`` are rows ``_PER + 2 part`` and the next.
+    Returns whether some point's offset exceeds :data:`MID_ANGLE`.
+    """
+    far = False
+    rs, rc = _PER + 2 * part, _PER + 2 * part + 1
+    for j in range(W.shape[1]):
+        x = wavenumber * (W[_Q, j] - anchor[j])
+        far |= abs(x) > MID_ANGLE
+        sx, cx = _sincos_mid(x)
+        W[_ACC, j] = amplitude * (W[rs, j] * cx + W[rc, j] * sx)
+    return far
+
+
+@nb.njit(cache=True, nogil=True)
+def _add(W, src, dst):
+    for j in range(W.shape[1]):
+        W[dst, j] += W[src, j]
+
+
+@nb.njit(cache=True, nogil=True)
+def _angles(W, k):
+    """Sines and cosines of rail angle ``k`` at every point, by series where it is small."""
+    far = False
+    for j in range(W.shape[1]):
+        a = W[_VALS + 3 + k, j]
+        far |= abs(a) > SMALL_ANGLE
+        W[_SIN + k, j], W[_COS + k, j] = _sincos_small(a)
+    if far:
+        for j in range(W.shape[1]):
+            a = W[_VALS + 3 + k, j]
+            if abs(a) > SMALL_ANGLE:
+                W[_SIN + k, j], W[_COS + k, j] = np.sin(a), np.cos(a)
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _profile_machine(i, e, chain, img, rail, varies, anchor, trig, w8, work, passes, ox, oy):
+    """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
+
+    The crossing of each point: a Newton step with the profile-free slope, then
+    guarded secant steps, all points of the machine at once, pass by pass. A point
+    stops when its next correction is within :data:`CONVERGED_ULPS` rounding units
+    of camera x (or after ``passes`` evaluations), takes that last correction into
+    its rail position, and is left alone by later passes: its numbers depend on
+    nothing but itself. ``trig`` (2 P, m) holds the sines and cosines of the
+    periodic parts' ``k anchor``; ``work`` (21 + 2 P, m) and ``w8`` (8, 3, 4) are scratch.
+    """
+    px, py, m = img.px, img.py, img.px.shape[0]
+    _split(e, chain.offsets, chain.n_object, chain.rail, w8)
+    A, B = w8[6], w8[7]
+    camera_side = chain.rail >= chain.n_object
+    nominal = -A[0, 0] if camera_side else A[0, 0]
+    inv_nominal = 1.0 / nominal
+    W = work  # rows: see the _W* constants
+    scale = abs(A[0, 3])
+    for j in range(m):
+        W[_WX, j] = B[0, 0] * px[j] + B[0, 1] * py[j] + B[0, 3]
+        W[_WY, j] = B[1, 0] * px[j] + B[1, 1] * py[j] + B[1, 3]
+        W[_WZ, j] = B[2, 0] * px[j] + B[2, 1] * py[j] + B[2, 3]
+        W[_Q, j] = (
+            -(A[0, 0] * W[_WX, j] + A[0, 1] * W[_WY, j] + A[0, 2] * W[_WZ, j] + A[0, 3]) / nominal
+        )
+        scale = max(scale, abs(W[_WX, j]) + abs(W[_WY, j]) + abs(W[_WZ, j]) + abs(W[_Q, j]))
+        W[_STEP, j] = np.nan
+        W[_QPREV, j] = W[_FPREV, j] = 0.0
+    # Near the root the camera x is rounding noise of terms up to ``scale``.
+    tol = CONVERGED_ULPS * 2.220446049250313e-16 * scale * abs(inv_nominal)
     for k in range(6):
-        out[k] = const[i, k]
+        W[_VALS + k, :] = rail.constant[i, k]
+    for k in range(3):
+        if not varies[3 + k]:
+            W[_SIN + k, :] = np.sin(rail.constant[i, 3 + k])
+            W[_COS + k, :] = np.cos(rail.constant[i, 3 + k])
+    for p in range(rail.kinds.shape[0]):
+        if rail.kinds[p] == 1:  # sin and cos of k anchor + phase, by the angle-sum rule
+            phase = rail.coef[i, rail.coef_start[p] + 1]
+            sp, cp = np.sin(phase), np.cos(phase)
+            for j in range(m):
+                W[_PER + 2 * p, j] = trig[2 * p, j] * cp + trig[2 * p + 1, j] * sp
+                W[_PER + 2 * p + 1, j] = trig[2 * p + 1, j] * cp - trig[2 * p, j] * sp
+    # The record's fields once per machine: reading them costs reference counting.
+    kinds, components, starts, lengths = rail.kinds, rail.components, rail.coef_start, rail.coef_len
+    coef = rail.coef[i]
+    table = np.vstack((rail.table_x, rail.table_y))
+    scales = np.empty((kinds.shape[0], 2))
     for p in range(kinds.shape[0]):
-        if kinds[p] == 0:  # power series in s over the travel, Horner
-            s = sa * q + sb
-            v = coef[i, cstart[p] + clen[p] - 1]
-            for k in range(clen[p] - 2, -1, -1):
-                v = v * s + coef[i, cstart[p] + k]
-        elif kinds[p] == 1:  # amplitude * sin(k q + phase)
-            v = coef[i, cstart[p]] * np.sin(scal[p] * q + coef[i, cstart[p] + 1])
+        if kinds[p] == 0:
+            scales[p, 0], scales[p, 1] = rail.s_scale, rail.s_offset
         else:
-            a, b = tstart[p], tstart[p] + tlen[p]
-            v = np.interp(q, tx[a:b], ty[a:b])
-        out[comps[p]] += v
+            scales[p, 0], scales[p, 1] = rail.wavenumber[p], 0.0
+    for it in range(passes):
+        for k in range(6):
+            if varies[k]:
+                W[_VALS + k, :] = rail.constant[i, k]
+        for p in range(rail.kinds.shape[0]):
+            if kinds[p] == 2:
+                first, length = rail.table_start[p], rail.table_len[p]
+            else:
+                first, length = starts[p], lengths[p]
+            k0, k1, comp = scales[p, 0], scales[p, 1], components[p]
+            _rail_part(kinds[p], coef, first, length, k0, k1, W, anchor, table, p, comp)
+        for k in range(3):
+            if varies[3 + k]:
+                _angles(W, k)
+        if _crossing_pass(W, A, nominal, inv_nominal, tol, camera_side, it, it == passes - 1) == 0:
+            break
+    f, k1 = img.focal_length_mm, img.k1
+    for j in range(m):  # the last pass left every point's errors at its rail position
+        x, y, z = _rail_vector(W, j, camera_side)
+        Y = A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + A[1, 3]
+        Z = A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + A[2, 3]
+        u = Y / (Z + f)
+        ox[j] = -(W[_Q, j] + W[_STEP, j]) * img.d_nominal - img.x_origin - img.x_ideal[j]
+        oy[j] = f * u * (1.0 + k1 * u * u) - img.y_ideal[j]
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _rail_vector(W, j, camera_side):
+    """Point ``j``'s vector before ``A`` at its rail position, from the rows of ``W``."""
+    s0, s1, s2 = W[_SIN, j], W[_SIN + 1, j], W[_SIN + 2, j]
+    c0, c1, c2 = W[_COS, j], W[_COS + 1, j], W[_COS + 2, j]
+    if camera_side:  # (Rz Ry Rx)^T (w - delta - q x)
+        x, y, z = (
+            W[_WX, j] - W[_VALS, j] - W[_Q, j],
+            W[_WY, j] - W[_VALS + 1, j],
+            W[_WZ, j] - W[_VALS + 2, j],
+        )
+        x, y = c2 * x + s2 * y, c2 * y - s2 * x
+        x, z = c1 * x - s1 * z, c1 * z + s1 * x
+        y, z = c0 * y + s0 * z, c0 * z - s0 * y
+        return x, y, z
+    x, y, z = W[_WX, j], W[_WY, j], W[_WZ, j]  # Rz Ry Rx w + delta + q x
+    y, z = c0 * y - s0 * z, s0 * y + c0 * z
+    x, z = c1 * x + s1 * z, c1 * z - s1 * x
+    x, y = c2 * x - s2 * y, s2 * x + c2 * y
+    return x + W[_VALS, j] + W[_Q, j], y + W[_VALS + 1, j], z + W[_VALS + 2, j]
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _crossing_pass(W, A, nominal, inv_nominal, tol, camera_side, it, last):
+    """One step of every point's crossing solve at its rail position ``W[_Q]``.
+
+    Branch-free and with few stores, so that the loop vectorises. ``W[_STEP]`` is
+    NaN while a point is solving; when it stops, its last correction, and its
+    rail position stays, so that later passes recompute its vector to the same
+    bits. Returns how many points are still to converge.
+    """
+    remaining = 0
+    secant_ok = it > 0
+    for j in range(W.shape[1]):
+        x, y, z = _rail_vector(W, j, camera_side)
+        X = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + A[0, 3]
+        q = W[_Q, j]
+        secant = (X - W[_FPREV, j]) / (q - W[_QPREV, j])
+        usable = secant_ok & (abs(secant * inv_nominal - 1.0) < 0.5)  # else rounding noise
+        step = -X / (secant if usable else nominal)
+        active = np.isnan(W[_STEP, j])
+        stop = active & ((abs(step) <= tol) | last)
+        go_on = active & ~stop
+        W[_Q, j] = q + step if go_on else q
+        W[_STEP, j] = step if stop else W[_STEP, j]
+        W[_QPREV, j], W[_FPREV, j] = q, X
+        remaining += go_on
+    return remaining
+
+
+#: Machines per task of the parallel loop (a task allocates its scratch once).
+CHUNK = 32
 
 
 @nb.njit(parallel=True, cache=True, error_model="numpy")
-def profile_image_error(
-    errors,
-    offsets,
-    n_object,
-    rail,
-    px,
-    py,
-    f,
-    k1,
-    x_ideal,
-    y_ideal,
-    d_nominal,
-    x_origin,
-    const,
-    profile,
-    steps,
-):
+def profile_image_error(errors, chain, img, rail, passes):
     """Exact image error with rail errors that vary along the travel.
 
     The same algorithm as :meth:`tolalloc.model.error_model.ErrorModel._camera_points_along_rail`
-    (a Newton step with the profile-free slope, then guarded secant steps), one
-    machine and point at a time. ``errors`` has zeros at the rail's six entries;
-    ``const`` and the packed parts (:meth:`tolalloc.model.profiles.RailProfiles.packed`)
-    give the rail's errors.
+    (a Newton step with the profile-free slope, then guarded secant steps), but
+    each point stops once converged (:func:`_profile_machine`).
+
+    Parameters
+    ----------
+    errors : (n, 6 J)
+        Error vectors, mm and rad, with zeros at the rail's six entries.
+    chain : ChainFrames
+    img : Imaging
+        See :func:`image_error`.
+    rail : PackedRail
+        The rail's errors, constant and varying (:meth:`RailProfiles.packed`).
+    passes : int
+        Most evaluations of the rail per point.
+
+    Returns ``err_x`` (object mm) and ``err_y`` (image-plane mm), each (n, m).
     """
-    n, m = errors.shape[0], px.shape[0]
+    n, m, P = errors.shape[0], img.px.shape[0], rail.kinds.shape[0]
     out_x = np.empty((n, m))
     out_y = np.empty((n, m))
-    scratch = np.empty((n, 8, 3, 4))
     varies = np.zeros(6, dtype=np.bool_)
-    comps = profile[1]
-    for p in range(comps.shape[0]):
-        varies[comps[p]] = True
-    camera_side = rail >= n_object
-    for i in nb.prange(n):
-        w8 = scratch[i]
-        _split(errors[i], offsets, n_object, rail, w8)
-        A, B = w8[6], w8[7]
-        nominal = -A[0, 0] if camera_side else A[0, 0]
-        vals = np.empty(6)
-        c = np.cos(const[i, 3:])
-        s = np.sin(const[i, 3:])
-        for j in range(m):
-            wx = B[0, 0] * px[j] + B[0, 1] * py[j] + B[0, 3]
-            wy = B[1, 0] * px[j] + B[1, 1] * py[j] + B[1, 3]
-            wz = B[2, 0] * px[j] + B[2, 1] * py[j] + B[2, 3]
-            q_prev = -(A[0, 0] * wx + A[0, 1] * wy + A[0, 2] * wz + A[0, 3]) / nominal
-            q = q_prev
-            f_prev = 0.0
-            for it in range(steps + 1):
-                _rail_values(i, q, const, profile, vals)
-                for k in range(3):
-                    if varies[3 + k]:
-                        c[k], s[k] = np.cos(vals[3 + k]), np.sin(vals[3 + k])
-                if camera_side:
-                    x, y, z = _rotate(c, s, wx - vals[0] - q, wy - vals[1], wz - vals[2], True)
-                else:
-                    x, y, z = _rotate(c, s, wx, wy, wz, False)
-                    x, y, z = x + vals[0] + q, y + vals[1], z + vals[2]
-                X = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + A[0, 3]
-                if it == steps:
-                    Y = A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + A[1, 3]
-                    Z = A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + A[2, 3]
-                    u = Y / (Z + f)
-                    out_x[i, j] = -q * d_nominal - x_origin - x_ideal[j]
-                    out_y[i, j] = f * u * (1.0 + k1 * u * u) - y_ideal[j]
-                    break
-                slope = nominal
-                if it > 0:
-                    secant = (X - f_prev) / (q - q_prev)
-                    if abs(secant / nominal - 1.0) < 0.5:  # else rounding noise near convergence
-                        slope = secant
-                q_prev, f_prev = q, X
-                q = q - X / slope
+    for p in range(P):
+        varies[rail.components[p]] = True
+    # Each point's profile-free crossing anchors the periodic parts' phases.
+    anchor = -(img.x_ideal + img.x_origin) / img.d_nominal
+    trig = np.empty((2 * P, m))
+    for p in range(P):
+        trig[2 * p] = np.sin(rail.wavenumber[p] * anchor)
+        trig[2 * p + 1] = np.cos(rail.wavenumber[p] * anchor)
+    for c in nb.prange((n + CHUNK - 1) // CHUNK):
+        work = np.empty((_PER + 2 * P, m))
+        w8 = np.empty((8, 3, 4))
+        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
+            _profile_machine(
+                i,
+                errors[i],
+                chain,
+                img,
+                rail,
+                varies,
+                anchor,
+                trig,
+                w8,
+                work,
+                passes,
+                out_x[i],
+                out_y[i],
+            )
     return out_x, out_y

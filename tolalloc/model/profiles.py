@@ -8,10 +8,7 @@ from functools import cache
 import numpy as np
 from numpy.polynomial import legendre, polynomial
 
-#: Points along the travel at which a polynomial's range is measured when it is
-#: scaled into its band; the extremes are then refined by a parabola through
-#: the grid point and its neighbours.
-RANGE_GRID = 129
+from tolalloc.model.kernel_inputs import PackedRail
 
 
 class RailProfiles:
@@ -85,8 +82,14 @@ class RailProfiles:
             out[component] = out[component] + self._value(kind, data, q)
         return out
 
-    def packed(self):
-        """The parts as flat arrays for :func:`tolalloc.model.kernels.profile_image_error`."""
+    def packed(self, extra=None) -> PackedRail:
+        """The parts as flat arrays for :func:`tolalloc.model.kernels.profile_image_error`.
+
+        Parameters
+        ----------
+        extra : ndarray, shape (n, 6), optional
+            Constants to add (the rail's static errors), as in :meth:`__call__`.
+        """
         kinds, comps, starts, lens, scal, tstart, tlen = [], [], [], [], [], [], []
         columns, tx, ty = [], [], []
         for kind, component, data in self.parts:
@@ -108,37 +111,49 @@ class RailProfiles:
             ty.append(np.asarray(y, float))
         coef = np.ascontiguousarray(np.vstack(columns).T) if columns else np.zeros((self.n, 0))
         ints = [np.array(v, dtype=np.int64) for v in (kinds, comps, starts, lens, tstart, tlen)]
-        return (
-            *ints[:4],
-            np.array(scal, float),
-            coef,
-            np.concatenate(tx),
-            np.concatenate(ty),
-            *ints[4:],
+        constant = self.constant if extra is None else self.constant + extra
+        sa, sb = self.s_map()
+        return PackedRail(
+            constant=np.ascontiguousarray(constant, dtype=float),
+            kinds=ints[0],
+            components=ints[1],
+            coef_start=ints[2],
+            coef_len=ints[3],
+            wavenumber=np.array(scal, float),
+            coef=coef,
+            table_x=np.concatenate([np.zeros(0), *tx]),  # a rail of constants has no parts
+            table_y=np.concatenate([np.zeros(0), *ty]),
+            table_start=ints[4],
+            table_len=ints[5],
+            s_scale=float(sa),
+            s_offset=float(sb),
         )
 
 
 def scaled_legendre(shape_coefficients, amplitude, centre):
-    """Legendre coefficients of a curve spanning ``centre +- amplitude`` over [-1, 1].
+    """Legendre coefficients of a curve spanning exactly ``centre +- amplitude`` over [-1, 1].
+
+    The curve's extremes are found exactly (see :func:`power_series_range`), so
+    its peak-to-valley is ``2 amplitude`` and it never leaves that range.
 
     Parameters
     ----------
     shape_coefficients : ndarray, shape (deg, n)
         Coefficients of P_1 ... P_deg (the shape; the constant term is ignored).
     amplitude : ndarray, shape (n,)
-        Half the peak-to-valley the curve is scaled to.
-    centre : float
+        Half the peak-to-valley the curve is scaled to (model or drawing units).
+    centre : float or ndarray, shape (n,)
         Mid-range value of the curve.
 
     Returns
     -------
     C : ndarray, shape (deg + 1, n)
+        Legendre coefficients of P_0 ... P_deg. A flat shape (all zero) gives
+        the constant ``centre``.
     """
     deg, n = shape_coefficients.shape
     C = np.vstack([np.zeros((1, n)), shape_coefficients])
-    s = np.linspace(-1.0, 1.0, RANGE_GRID)
-    h = polynomial.polyval(s, (_legendre_to_power(deg + 1) @ C)[:, :, None], tensor=False)
-    top, bottom = _peak(h), -_peak(-h)
+    bottom, top = power_series_range(_legendre_to_power(deg + 1) @ C)
     span = np.where(top > bottom, top - bottom, 1.0)
     gain = 2.0 * amplitude / span
     C = C * gain
@@ -146,17 +161,70 @@ def scaled_legendre(shape_coefficients, amplitude, centre):
     return C
 
 
-def _peak(h):
-    """Maximum over the last axis, refined by a parabola through its neighbours."""
-    n, g = h.shape
-    i = np.clip(np.argmax(h, axis=1), 1, g - 2)
-    rows = np.arange(n)
-    left, mid, right = h[rows, i - 1], h[rows, i], h[rows, i + 1]
-    curvature = left - 2.0 * mid + right
+def power_series_range(coefficients):
+    """Exact minimum and maximum over [-1, 1] of many power series at once.
+
+    The extremes lie at the ends or where the derivative vanishes; its roots
+    come in closed form up to a quadratic and from the eigenvalues of a batch
+    of companion matrices above.
+
+    Parameters
+    ----------
+    coefficients : ndarray, shape (k, n)
+        Power-series coefficients, constant term first, of ``n`` polynomials.
+
+    Returns
+    -------
+    low, high : ndarray, shape (n,)
+        Each polynomial's minimum and maximum over [-1, 1], attained values
+        (the polynomial evaluated at points of [-1, 1]).
+    """
+    c = np.asarray(coefficients, dtype=float)
+    k, n = c.shape
+    derivative = c[1:] * np.arange(1, k)[:, None]
+    ends = np.broadcast_to([-1.0, 1.0], (n, 2))
+    s = np.concatenate([ends, _stationary_points(derivative)], axis=1)
+    values = polynomial.polyval(s, c[:, :, None], tensor=False)
+    return values.min(axis=1), values.max(axis=1)
+
+
+def _stationary_points(d):
+    """Points of [-1, 1] including every real root there of the series ``d`` (k, n).
+
+    Returns (n, r). Complex roots and roots outside contribute clipped real
+    parts, harmless extra candidates; a vanishing leading coefficient lowers
+    the degree for that polynomial only.
+    """
+    k, n = d.shape
+    if k <= 3:
+        return _quadratic_roots(np.vstack([d, np.zeros((3 - k, n))]))
+    out = np.empty((n, k - 1))
+    full = d[-1] != 0.0
+    if full.any():
+        companion = np.zeros((int(full.sum()), k - 1, k - 1))
+        companion[:, np.arange(1, k - 1), np.arange(k - 2)] = 1.0
+        companion[:, :, -1] = -(d[:-1, full] / d[-1, full]).T
+        out[full] = np.clip(np.linalg.eigvals(companion).real, -1.0, 1.0)
+    if not full.all():
+        lower = _stationary_points(d[:-1, ~full])
+        out[~full] = np.pad(lower, ((0, 0), (0, k - 1 - lower.shape[1])), constant_values=-1.0)
+    return out
+
+
+def _quadratic_roots(d):
+    """Candidates (n, 2) for the real roots of ``d0 + d1 s + d2 s^2`` in [-1, 1].
+
+    The cancellation-free form: ``q = -(d1 + sign(d1) sqrt(disc)) / 2``, roots
+    ``q / d2`` and ``d0 / q``; the second is the linear root when ``d2 = 0``. A
+    negative discriminant is taken as zero (the vertex, a harmless candidate);
+    undefined roots (no root at all) become the end -1.
+    """
+    d0, d1, d2 = d
+    disc = np.maximum(d1 * d1 - 4.0 * d0 * d2, 0.0)
+    q = -0.5 * (d1 + np.copysign(np.sqrt(disc), d1))
     with np.errstate(divide="ignore", invalid="ignore"):
-        vertex = mid - (right - left) ** 2 / (8.0 * curvature)
-    refined = np.where(curvature < 0, np.maximum(vertex, mid), mid)
-    return np.maximum(refined, h.max(axis=1))
+        roots = np.column_stack([q / d2, d0 / q])
+    return np.clip(np.where(np.isfinite(roots), roots, -1.0), -1.0, 1.0)
 
 
 @cache

@@ -7,6 +7,7 @@ from __future__ import annotations
 import datetime as dt
 import io
 import platform
+from typing import TYPE_CHECKING
 
 import cvxpy
 import jinja2
@@ -16,6 +17,10 @@ import scipy
 
 from tolalloc.report import plots
 from tolalloc.version import __version__
+
+if TYPE_CHECKING:
+    from tolalloc.report.review import Review
+    from tolalloc.study.loader import Study
 
 _ENV = jinja2.Environment(
     loader=jinja2.PackageLoader("tolalloc.report", "templates"),
@@ -37,7 +42,7 @@ def svg(fig) -> str:
     return text[text.index("<svg") :]
 
 
-def fmt(value, digits=4):
+def fmt(value: object, digits: int = 4) -> str:
     if value is None or (isinstance(value, float) and not np.isfinite(value)):
         return "-"
     if isinstance(value, float | np.floating):
@@ -49,12 +54,12 @@ _ENV.filters["fmt"] = fmt
 _ENV.filters["pct"] = lambda v, d=2: "-" if v is None else f"{100 * v:.{d}f} %"
 
 
-def render(review, date=None) -> str:
+def render(review: Review, date: dt.date | None = None) -> str:
     """The report's HTML text. ``date`` (default today) is its only varying line."""
     return _ENV.get_template("report.html.j2").render(**context(review, date))
 
 
-def context(review, date=None) -> dict:
+def context(review: Review, date: dt.date | None = None) -> dict:
     study, sim = review.study, review.simulation
     figures = {
         "shares": svg(plots.plot_shares(review.sensitivity)),
@@ -67,6 +72,8 @@ def context(review, date=None) -> dict:
         figures["bands"] = svg(plots.plot_bands(table))
         b = max(study.budget.x_px, study.budget.y_px)
         figures["sweep"] = svg(plots.plot_sweep(review.sweep, b, (b, alloc.cost)))
+    if review.raw_simulation is not None:
+        figures["raw_simulation"] = svg(review.raw_simulation.plot())
     return {
         "review": review,
         "study": study,
@@ -83,10 +90,30 @@ def context(review, date=None) -> dict:
         "diff_rows": [] if review.diff is None else review.diff.to_dict(orient="records"),
         "current_cost": current_cost(study),
         "provenance": provenance(review, date),
+        "calibration": calibration_summary(study, review.calibration),
+        "buys": review.calibration_buys(),
     }
 
 
-def machine_rows(study):
+def calibration_summary(study: Study, label: str) -> str:
+    """One sentence: which calibration the numbers assume."""
+    cal = study.calibration
+    if cal.model == "none":
+        return "No calibration is assumed: every number is the raw image error."
+    where = "the study's target" if cal.target_given else "the field's cell centres (default)"
+    noise = cal.target_noise_px
+    text = (
+        f"Every number assumes the {label} calibration, fitted on {len(cal.target_mm)} points of "
+        f"{where}"
+    )
+    if np.any(noise > 0):
+        text += f" located to {noise[0]:g} px (x) and {noise[1]:g} px (y), 1 sigma"
+    if cal.drift:
+        text += f"; drift of {', '.join(cal.drift)} is not calibrated"
+    return text + ": errors are the residual after that correction."
+
+
+def machine_rows(study: Study) -> list[dict]:
     rows = []
     for branch in ("object", "camera"):
         for j in getattr(study.chain, branch):
@@ -109,7 +136,7 @@ def field_summary(P) -> str:
     return f"{len(P)} points, x {x.min():g} to {x.max():g} mm, y {y.min():g} to {y.max():g} mm"
 
 
-def tolerance_rows(study):
+def tolerance_rows(study: Study) -> list[dict]:
     rows = []
     for name in study.sources:
         tol = study.tolerances.get(name)
@@ -146,7 +173,7 @@ def tolerance_rows(study):
     return rows
 
 
-def ranking_rows(review):
+def ranking_rows(review: Review) -> list[dict]:
     """Per source: Fig. 5 shares, first-order variance shares and Sobol ST per output."""
     table = review.sensitivity.set_index(["direction", "name"])
     shares = review.first_order_shares()
@@ -168,13 +195,12 @@ def ranking_rows(review):
     return sorted(rows, key=lambda r: -(r["st_combined"] or 0))
 
 
-def current_cost(study):
-    return float(
-        sum(study.cost_of(n).value(t.half_width) for n, t in study.tolerances.items() if t.random)
-    )
+def current_cost(study: Study) -> float:
+    """The current bands' cost: the study's one definition (locked bands included)."""
+    return study.cost()
 
 
-def provenance(review, date):
+def provenance(review: Review, date: dt.date | None) -> dict:
     study = review.study
     return {
         "tolalloc": __version__,

@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 from matplotlib.figure import Figure
 
 from tolalloc.analysis.streaming import bin_edges
+
+if TYPE_CHECKING:
+    import pandas as pd
 
 
 def _coarse_histogram(counts, top, bins=60):
@@ -118,8 +123,28 @@ def plot_shares(table) -> Figure:
     return fig
 
 
-def plot_sweep(df, budget_px=None, chosen=None) -> Figure:
-    """Cost against budget from the surrogate (a Pareto curve)."""
+def plot_sweep(
+    df: pd.DataFrame,
+    budget_px: float | None = None,
+    chosen: tuple[float, float] | None = None,
+) -> Figure:
+    """Cost against budget from the surrogate (a Pareto curve).
+
+    Parameters
+    ----------
+    df : DataFrame
+        As :func:`tolalloc.sweep` returns it: ``budget_px``, ``cost``, ``status``;
+        only the ``"optimal"`` rows are drawn.
+    budget_px : float, optional
+        The study's budget (px), drawn as a vertical line.
+    chosen : (float, float), optional
+        ``(budget_px, cost)`` of the proposed allocation, drawn as a star.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        One axes, cost on a log scale.
+    """
     fig = Figure(figsize=(6, 3.8), layout="constrained")
     ax = fig.subplots()
     ok = df[df.status == "optimal"]

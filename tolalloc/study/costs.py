@@ -23,6 +23,24 @@ DEFAULT = {"model": "reciprocal", "A": 0.0, "B": 1.0, "k": 1.0, "m": 0.1, "weigh
 
 @dataclass(frozen=True)
 class CostModel:
+    """What a band of half-width T costs, in the study's (relative) cost unit.
+
+    Attributes
+    ----------
+    model : str
+        One of :data:`MODELS`.
+    A : float
+        Fixed cost of the feature, >= 0.
+    B : float
+        Scale of the tolerance-dependent part, > 0.
+    k : float
+        Sutherland's exponent (``reciprocal`` is k = 1, ``spotts`` k = 2), > 0.
+    m : float
+        Exponential model's rate, per drawing unit, > 0.
+    weight : float
+        Multiplies the whole cost, > 0.
+    """
+
     model: str = DEFAULT["model"]
     A: float = DEFAULT["A"]
     B: float = DEFAULT["B"]
@@ -35,7 +53,7 @@ class CostModel:
         return {"reciprocal": 1.0, "spotts": 2.0}.get(self.model, self.k)
 
     def value(self, T):
-        """Cost of half-width(s) ``T`` (numpy)."""
+        """Cost of half-width(s) ``T`` (drawing units, > 0; any shape): an array of that shape."""
         T = np.asarray(T, dtype=float)
         if self.model == "exponential":
             return self.weight * (self.A + self.B * np.exp(-self.m * T))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from tolalloc.errors import TolallocError
+from tolalloc.errors import StudyError
 
 
 def read_csv_text(path, allowed, required=()) -> pd.DataFrame:
@@ -13,26 +13,26 @@ def read_csv_text(path, allowed, required=()) -> pd.DataFrame:
 
     Raises
     ------
-    TolallocError
+    StudyError
         Unreadable file, unknown or missing column, or no data rows.
     """
     path = str(path)
     try:
         df = pd.read_csv(path, dtype=str, skipinitialspace=True, keep_default_na=False)
     except FileNotFoundError:
-        raise TolallocError("file not found", path) from None
+        raise StudyError("file not found", path) from None
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
-        raise TolallocError(f"not a readable CSV file ({exc})", path) from None
+        raise StudyError(f"not a readable CSV file ({exc})", path) from None
     df.columns = [c.strip() for c in df.columns]
     allowed = list(allowed)
     for col in df.columns:
         if col not in allowed:
-            raise TolallocError(f"unknown column; expected some of {_short(allowed)}", path, col)
+            raise StudyError(f"unknown column; expected some of {_short(allowed)}", path, col)
     for col in required:
         if col not in df.columns:
-            raise TolallocError("missing required column", path, col)
+            raise StudyError("missing required column", path, col)
     if len(df) == 0:
-        raise TolallocError("no data rows", path)
+        raise StudyError("no data rows", path)
     return df
 
 
@@ -55,10 +55,46 @@ def to_numbers(col: pd.Series, path: str, allow_empty=False) -> pd.Series:
         bad &= text.to_numpy() != ""
     if bad.any():
         i = int(np.argmax(bad))
-        raise TolallocError(
+        raise StudyError(
             f"row {i + 1}: expected a finite number, got {col.iloc[i]!r}", path, col.name
         )
     return values.astype(float)
+
+
+def read_rail_table(path, travel_mm) -> np.ndarray:
+    """A rail profile's measured table: ``position_mm, value`` rows covering the travel.
+
+    Parameters
+    ----------
+    path : str or Path
+        CSV with columns ``position_mm`` and ``value`` (drawing units).
+    travel_mm : (float, float)
+        The rail's travel, which the table must cover.
+
+    Returns
+    -------
+    ndarray, shape (k, 2)
+        Rows of strictly increasing ``position_mm`` and their ``value``.
+
+    Raises
+    ------
+    StudyError
+        Naming the file (and the column where one is at fault).
+    """
+    columns = ("position_mm", "value")
+    table = read_numeric_csv(path, columns, required=columns)[list(columns)].to_numpy()
+    if len(table) < 2:
+        raise StudyError("expected at least two rows of position_mm, value", str(path))
+    if np.any(np.diff(table[:, 0]) <= 0):
+        raise StudyError("expected strictly increasing position_mm", str(path))
+    lo, hi = travel_mm
+    if table[0, 0] > lo or table[-1, 0] < hi:
+        raise StudyError(
+            f"covers {table[0, 0]:g} to {table[-1, 0]:g} mm but the rail travels "
+            f"{lo:g} to {hi:g} mm; the table must cover the whole travel",
+            str(path),
+        )
+    return table
 
 
 def _short(names) -> str:

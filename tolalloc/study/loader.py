@@ -2,28 +2,36 @@
 
 A study holds the kinematic chain, the camera, the field of object points, the
 drawing units, the tolerance bands and the pixel-error budget. Every problem
-in the file is reported as a :class:`~tolalloc.errors.TolallocError` naming the
+in the file is reported as a :class:`~tolalloc.errors.StudyError` naming the
 file, the key and what was expected; nothing is half-loaded.
 """
 
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 import tomllib
+import warnings
 from dataclasses import dataclass, field, replace
 from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 
-from tolalloc.errors import TolallocError
+from tolalloc.errors import StudyError
 from tolalloc.model.camera import LineScanCamera
 from tolalloc.model.chain import Chain, Joint
 from tolalloc.model.error_model import ErrorModel
+from tolalloc.model.resolution import periodic_resolution_warnings
 from tolalloc.study import units as u
+from tolalloc.study.calibration import Calibration, parse_calibration
+from tolalloc.study.costs import CostModel
 from tolalloc.study.reader import Reader
+from tolalloc.study.steps import SERIES
 from tolalloc.study.tolerances import Tolerance, parse_cost_defaults, parse_tolerances
+from tolalloc.study.types import StudyWarning
+from tolalloc.study.units import source_kind
 
 _TOP = (
     "study",
@@ -37,45 +45,36 @@ _TOP = (
     "costs",
     "allocation",
     "revision",
+    "calibration",
+    "measurand",
 )
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
 
 
 @dataclass(frozen=True)
 class Budget:
-    """Pixel-error budget per image direction and the yield it must be met with."""
+    """Error budgets and the yield they must be met with.
+
+    A budget that is not set is ``inf`` (it then never binds): ``x_px`` and
+    ``y_px`` may be left out when ``length_um`` is set.
+
+    Attributes
+    ----------
+    x_px, y_px : float
+        Image error budget per direction, pixels.
+    yield_target : float
+    length_um : float
+        Budget on every measured length's change, object um (``inf``: none).
+    """
 
     x_px: float
     y_px: float
     yield_target: float = 0.9973
+    length_um: float = float("inf")
 
 
-SERIES = {  # ISO 3 preferred numbers, one decade
-    "R5": (1.0, 1.6, 2.5, 4.0, 6.3),
-    "R10": (1.0, 1.25, 1.6, 2.0, 2.5, 3.15, 4.0, 5.0, 6.3, 8.0),
-    "R20": (
-        1.0,
-        1.12,
-        1.25,
-        1.4,
-        1.6,
-        1.8,
-        2.0,
-        2.24,
-        2.5,
-        2.8,
-        3.15,
-        3.55,
-        4.0,
-        4.5,
-        5.0,
-        5.6,
-        6.3,
-        7.1,
-        8.0,
-        9.0,
-    ),
-}
+#: The keys of a revision's ``[revision]`` table, in the order they are written
+#: (:mod:`tolalloc.study.revisions` writes them; :func:`load_study` accepts no others).
 REVISION_KEYS = (
     "parent_revision",
     "parent_sha256",
@@ -124,10 +123,48 @@ class AllocationSettings:
     series: str | None = None
     loosest_factor: float = 10.0
 
+    def step(self, kind: str) -> float:
+        """The drawing step of a ``"linear"`` or ``"angular"`` band (drawing units)."""
+        return self.step_linear if kind == "linear" else self.step_angular
+
 
 @dataclass(frozen=True, eq=False)
 class Study:
-    """A validated study. Build one with :func:`load_study`."""
+    """A validated study. Build one with :func:`load_study`.
+
+    Attributes
+    ----------
+    path : Path
+        The study file.
+    sha256 : str
+        SHA-256 of the file's bytes (a revision records its parent's).
+    name, title : str
+        The ``[study]`` name (letters, digits, ``_.-``) and its title.
+    revision : str
+        The drawing revision (``"A"`` by default).
+    parent : str or None
+        The parent revision's file, relative to this file's folder.
+    chain : Chain
+        The kinematic chain: object and camera branches, one prismatic rail.
+    camera : LineScanCamera
+    field_mm : ndarray, shape (m, 2)
+        Object points ``(x, y)``, mm.
+    units : dict
+        ``"linear"`` and ``"angular"`` drawing units.
+    tolerances : dict of str to Tolerance
+        Each named source's band; a source not named is exactly zero.
+    budget : Budget
+        Pixel budget and yield target.
+    allocation : AllocationSettings
+        The ``[allocation]`` table.
+    costs : dict of str to CostModel
+        Default cost model per kind (``"linear"``, ``"angular"``).
+    record : dict
+        The ``[revision]`` table of a written revision (keys :data:`REVISION_KEYS`).
+    calibration : Calibration
+        The ``[calibration]`` table and ``[[measurand]]`` entries (``model = "none"``
+        without them).
+    """
 
     path: Path
     sha256: str
@@ -141,10 +178,10 @@ class Study:
     units: dict = field(repr=False)
     tolerances: dict[str, Tolerance] = field(repr=False)
     budget: Budget = field(repr=False)
-    document: dict = field(repr=False)
     allocation: AllocationSettings = field(default_factory=AllocationSettings, repr=False)
     costs: dict = field(default_factory=dict, repr=False)
     record: dict = field(default_factory=dict, repr=False)
+    calibration: Calibration = field(default_factory=Calibration, repr=False)
 
     @property
     def sources(self) -> list[str]:
@@ -153,7 +190,7 @@ class Study:
     @property
     def kinds(self) -> list[str]:
         """``"linear"`` or ``"angular"`` for each source."""
-        return ["linear" if s.startswith("delta") else "angular" for s in self.sources]
+        return [source_kind(s) for s in self.sources]
 
     @cached_property
     def scale(self) -> np.ndarray:
@@ -165,14 +202,57 @@ class Study:
         return ErrorModel(self.chain, self.camera)
 
     def drawing_units(self, name: str) -> str:
-        return self.units["linear" if name.startswith("delta") else "angular"]
+        """The drawing unit of a source's band (``"um"``, ``"arcsec"``, ...).
 
-    def cost_of(self, name: str):
-        """The cost model of a source: its own, or its kind's default."""
+        Parameters
+        ----------
+        name : str
+            A source name of the chain (``delta12x``, ``eps15y``).
+
+        Returns
+        -------
+        str
+        """
+        return self.units[source_kind(name)]
+
+    def cost_of(self, name: str) -> CostModel:
+        """The cost model of a source: its own, or its kind's default.
+
+        Parameters
+        ----------
+        name : str
+            A source name of the chain.
+
+        Returns
+        -------
+        CostModel
+        """
         tol = self.tolerances.get(name)
         if tol is not None and tol.cost is not None:
             return tol.cost
-        return self.costs["linear" if name.startswith("delta") else "angular"]
+        return self.costs[source_kind(name)]
+
+    def cost(self, half_widths: dict | None = None) -> float:
+        """The cost of every random band, locked ones included (the one definition of cost).
+
+        Parameters
+        ----------
+        half_widths : dict, optional
+            Source name to half-width (drawing units) for the sources whose
+            band is to be priced at another value; the others are priced at
+            their current band.
+
+        Returns
+        -------
+        float
+            Sum of each band's cost model at its half-width (the cost models' unit).
+        """
+        half_widths = half_widths or {}
+        bands = {n: t.half_width for n, t in self.tolerances.items() if t.random}
+        unknown = set(half_widths) - set(bands)
+        if unknown:
+            raise KeyError(f"not random sources of the study: {sorted(unknown)}")
+        return float(sum(self.cost_of(n).value(t) for n, t in (bands | half_widths).items()))
 
     @property
     def parent_path(self) -> Path | None:
@@ -180,7 +260,18 @@ class Study:
         return None if self.parent is None else (self.path.parent / self.parent)
 
     def with_bands(self, half_widths: dict) -> Study:
-        """A copy whose named sources have new half-widths about their band centres."""
+        """A copy whose named sources have new half-widths about their band centres.
+
+        Parameters
+        ----------
+        half_widths : dict of str to float
+            Source name to half-width, drawing units; a source's centre, shift,
+            distribution and bounds are kept.
+
+        Returns
+        -------
+        Study
+        """
         tolerances = dict(self.tolerances)
         for name, t in half_widths.items():
             tol = tolerances[name]
@@ -188,24 +279,50 @@ class Study:
             tolerances[name] = replace(tol, lower=centre - t, upper=centre + t)
         return replace(self, tolerances=tolerances)
 
+    def with_calibration(self, model: str, degree: int = 0) -> Study:
+        """The same study fitting another calibration model (``--calibration``).
 
-def load_study(path) -> Study:
+        Parameters
+        ----------
+        model : str
+            One of :data:`tolalloc.study.calibration.MODELS`.
+        degree : int
+            Polynomial total degree (``model = "polynomial"`` only).
+
+        Raises
+        ------
+        StudyError
+            The study's target cannot determine the model (key ``[calibration] target``).
+        """
+        return replace(self, calibration=self.calibration.with_model(model, degree))
+
+
+def load_study(path: str | os.PathLike) -> Study:
     """Load and validate a study file.
+
+    Parameters
+    ----------
+    path : str or path-like
+        The study's TOML file; files it names (rail tables) are found from its folder.
+
+    Returns
+    -------
+    Study
 
     Raises
     ------
-    TolallocError
+    StudyError
         Naming the file, the key and what was expected.
     """
     path = Path(path)
     try:
         raw = path.read_bytes()
     except OSError as exc:
-        raise TolallocError(f"cannot read study file ({exc.strerror})", str(path)) from None
+        raise StudyError(f"cannot read study file ({exc.strerror})", str(path)) from None
     try:
         doc = tomllib.loads(raw.decode("utf-8"))
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-        raise TolallocError(f"not valid TOML: {exc}", str(path)) from None
+        raise StudyError(f"not valid TOML: {exc}", str(path)) from None
     r = Reader(path)
     r.keys(doc, _TOP, "top level")
     meta = _parse_meta(r, doc)
@@ -219,12 +336,13 @@ def load_study(path) -> Study:
         units=_parse_units(r, doc),
         tolerances=parse_tolerances(r, doc, chain.sources, chain.rail_joint),
         budget=_parse_budget(r, doc),
-        document=doc,
         allocation=_parse_allocation(r, doc),
         costs=parse_cost_defaults(r, doc),
         record=_parse_record(r, doc),
         **meta,
     )
+    cal = parse_calibration(path, doc, study.field_mm, study.tolerances, study.sources)
+    study = replace(study, calibration=cal)
     _check_geometry(r, study)
     return study
 
@@ -314,15 +432,21 @@ def _parse_field(r: Reader, doc):
 
 def _parse_budget(r: Reader, doc):
     t = r.table(doc, "budget", "[budget]")
-    r.keys(t, ("x_px", "y_px", "yield"), "[budget]")
+    r.keys(t, ("x_px", "y_px", "yield", "length_um"), "[budget]")
     y = r.number(t, "yield", "[budget]", 0.9973)
     if not 0.0 < y < 1.0:
         r.fail("[budget] yield", f"expected a fraction between 0 and 1, got {y}")
-    return Budget(
-        r.number(t, "x_px", "[budget]", check="positive"),
-        r.number(t, "y_px", "[budget]", check="positive"),
-        y,
-    )
+    inf = float("inf")
+    length = r.number(t, "length_um", "[budget]", check="positive") if "length_um" in t else inf
+    if length < inf and "measurand" not in doc:
+        r.fail("[budget] length_um", "a length budget needs one or more [[measurand]] entries")
+
+    def image(key):  # optional only next to a length budget
+        if key not in t and length < inf:
+            return inf
+        return r.number(t, key, "[budget]", check="positive")
+
+    return Budget(image("x_px"), image("y_px"), y, length)
 
 
 def _parse_joint(r: Reader, t, where):
@@ -393,5 +517,29 @@ def _check_geometry(r: Reader, study: Study):
         r.fail(
             f"[chain] {rail.name} travel_mm",
             f"the field is scanned at rail positions {q.min():g} to {q.max():g} mm, "
+            f"outside the travel [{lo:g}, {hi:g}]",
+        )
+    cal = study.calibration
+    _check_points(r, study, "[calibration] target", cal.target_mm)
+    _check_points(r, study, "[[measurand]] points", cal.measurand_points)
+    for name, tol in study.tolerances.items():
+        if tol.profile == "periodic":
+            for message in periodic_resolution_warnings(q[0], tol.period_mm, name=name):
+                warnings.warn(f"{r.path}: [tolerances] {message}", StudyWarning, 3)
+
+
+def _check_points(r: Reader, study: Study, key: str, points):
+    """Calibration target or measurand points: beyond the pinhole, within the rail travel."""
+    if not len(points):
+        return
+    q, _, z_c = study.model.camera_points(np.zeros((1, len(study.sources))), points)
+    f = study.camera.focal_length_mm
+    if np.any(z_c + f >= 0):
+        r.fail(key, f"a point lies within the focal length ({f} mm) of the camera")
+    lo, hi = study.chain.rail_joint.travel_mm
+    if q.min() < lo or q.max() > hi:
+        r.fail(
+            key,
+            f"points are scanned at rail positions {q.min():g} to {q.max():g} mm, "
             f"outside the travel [{lo:g}, {hi:g}]",
         )

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import math
 
-from tolalloc.errors import TolallocError
+from tolalloc.errors import StudyError
 
 _MISSING = object()
 
@@ -27,7 +27,8 @@ class Reader:
         self.path = str(path)
 
     def fail(self, where: str, message: str):
-        raise TolallocError(message, self.path, where)
+        """Raise :class:`~tolalloc.errors.StudyError` at key ``where`` of this file."""
+        raise StudyError(message, self.path, where)
 
     def keys(self, table: dict, allowed, where: str):
         unknown = sorted(set(table) - set(allowed))

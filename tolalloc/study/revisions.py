@@ -12,6 +12,8 @@ import pandas as pd
 import tomlkit
 
 from tolalloc.files import write_atomic
+from tolalloc.study.loader import REVISION_KEYS
+from tolalloc.study.steps import decimals
 from tolalloc.version import __version__
 
 
@@ -59,13 +61,25 @@ def revision_text(result, out: Path) -> str:
 
 
 def _set_band(tolerances, name, tol, t):
+    """Write half-width ``t`` about the band's centre (an asymmetric band keeps its centre)."""
+    if t == tol.half_width:
+        return  # unchanged: the parent's text stands as written
     centre = 0.5 * (tol.lower + tol.upper)
-    band = t if centre == 0 else [centre - t, centre + t]
+    # t is on a drawing step and the limits have few decimals: write them with
+    # those decimals, not with the float noise of centre - t.
+    places = max(decimals(t), decimals(tol.lower) + 1, decimals(tol.upper) + 1)
+    band = t if centre == 0 else [round(centre - t, places), round(centre + t, places)]
     entry = tolerances[name]
-    if isinstance(entry, dict):
-        entry["band"] = band
-    else:
+    if not isinstance(entry, dict):
         tolerances[name] = band
+        return
+    entry["band"] = band
+    if "shift_fraction" in entry:
+        # The allocation verified the process shift in drawing units; a fraction
+        # of the new band would move it. Write the shift that was verified
+        # (to 12 decimals: fraction x half-band carries float noise).
+        del entry["shift_fraction"]
+        entry["shift"] = round(tol.shift, 12)
 
 
 def _record(result, parent):
@@ -87,8 +101,9 @@ def _record(result, parent):
         "surrogate_scale": result.surrogate_scale,
         "tolalloc_version": __version__,
     }
-    for k, v in values.items():
-        rec[k] = v
+    assert set(values) == set(REVISION_KEYS)  # one list: what is written is what loads
+    for k in REVISION_KEYS:
+        rec[k] = values[k]
     return rec
 
 
@@ -128,7 +143,8 @@ def diff(a, b) -> pd.DataFrame:
             }
         )
     df = pd.DataFrame(rows)
-    costs = {c: sum(v for v in df[c] if v is not None) for c in ("old_cost", "new_cost")}
+    # A source only one side has costs nothing on the other (pandas holds its None as NaN).
+    costs = {c: float(df[c].sum(skipna=True)) for c in ("old_cost", "new_cost")}
     df.attrs = {
         "old": str(a.path),
         "new": str(b.path),
@@ -144,6 +160,8 @@ def _band(study, name):
 
 
 def _change(old, new):
+    if old is None and new is None:  # a fixed value (or none) on both sides: no band to change
+        return "same"
     if old is None or new is None:
         return "added" if old is None else "removed"
     if abs(new - old) <= 1e-12 * max(abs(old), 1.0):

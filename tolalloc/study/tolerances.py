@@ -33,87 +33,31 @@ A source the table does not name is exactly zero.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+import warnings
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from tolalloc.errors import TolallocError
 from tolalloc.study.costs import CostModel, parse_cost
-from tolalloc.study.csvio import read_numeric_csv
+from tolalloc.study.csvio import read_rail_table
 from tolalloc.study.reader import Reader
+from tolalloc.study.types import DEFAULTS, DISTRIBUTIONS, PROFILES, StudyWarning, Tolerance
+from tolalloc.study.units import source_kind
 
-DISTRIBUTIONS = ("normal", "uniform", "triangular", "truncnormal")
-PROFILES = ("constant", "polynomial", "periodic", "table")
-DEFAULTS = {"distribution": "normal", "coverage": 3.0}
+__all__ = [
+    "DEFAULTS",
+    "DISTRIBUTIONS",
+    "PROFILES",
+    "Tolerance",
+    "parse_cost_defaults",
+    "parse_tolerance",
+    "parse_tolerances",
+]
 _KEYS = ("band", "value", "distribution", "coverage", "shift", "shift_fraction")
 _ALLOCATION_KEYS = ("lock", "min", "max", "cost")
 _PROFILE_KEYS = {"polynomial": ("degree",), "periodic": ("period_mm",), "table": ("table",)}
-
-
-@dataclass(frozen=True)
-class Tolerance:
-    """One source's band and how its values are distributed within it.
-
-    Attributes
-    ----------
-    name : str
-    lower, upper : float
-        Band limits in drawing units (um or arcsec by default).
-    distribution : str
-        One of :data:`DISTRIBUTIONS`.
-    coverage : float
-        Half the band in standard deviations (normal and truncated normal).
-    shift : float
-        Mean shift from the band's centre, drawing units.
-    value : float or None
-        A fixed measured value; then the band is ``(value, value)``.
-    profile : str
-        Rail sources only: one of :data:`PROFILES`.
-    degree : int
-        Polynomial profiles: the curve's degree.
-    period_mm : float
-        Periodic profiles: the period along the travel.
-    table : ndarray, shape (k, 2)
-        Table profiles: ``position_mm, value`` rows, increasing positions.
-    locked : bool
-        Allocation keeps this band as it is.
-    min_band, max_band : float or None
-        Allocation bounds on the half-width, drawing units.
-    cost : CostModel or None
-        This source's own cost model (None: the study's default for its kind).
-    """
-
-    name: str
-    lower: float
-    upper: float
-    distribution: str = DEFAULTS["distribution"]
-    coverage: float = DEFAULTS["coverage"]
-    shift: float = 0.0
-    value: float | None = None
-    profile: str = "constant"
-    degree: int = 0
-    period_mm: float = 0.0
-    table: np.ndarray | None = field(default=None, repr=False, compare=False)
-    locked: bool = False
-    min_band: float | None = None
-    max_band: float | None = None
-    cost: CostModel | None = None
-
-    @property
-    def random(self) -> bool:
-        """Whether the source has a random part (a band) at all."""
-        return self.value is None and self.upper > self.lower
-
-    @property
-    def half_width(self) -> float:
-        return 0.5 * (self.upper - self.lower)
-
-    @property
-    def mean(self) -> float:
-        if self.value is not None:
-            return self.value
-        return 0.5 * (self.upper + self.lower) + self.shift
 
 
 def _band(r: Reader, value, loc):
@@ -142,7 +86,16 @@ def parse_tolerance(r: Reader, name: str, entry, defaults: dict, rail=None) -> T
         return tol
     if not tol.random:
         r.fail(f"[tolerances] {name}", f"{sorted(alloc)[0]!r} needs a band to allocate")
-    return replace(tol, **_parse_allocation(r, name, alloc, defaults["costs"]))
+    tol = replace(tol, **_parse_allocation(r, name, alloc, defaults["costs"]))
+    if tol.bound_warning is not None:
+        # A drawing outside its own bounds is what a review is for: load it, say so.
+        warnings.warn(
+            f"{r.path}: [tolerances] {name}: {tol.bound_warning}; the allocation proposes "
+            "only bands within the bounds",
+            StudyWarning,
+            stacklevel=2,
+        )
+    return tol
 
 
 def _parse_allocation(r: Reader, name, alloc, costs) -> dict:
@@ -156,12 +109,8 @@ def _parse_allocation(r: Reader, name, alloc, costs) -> dict:
         r.fail(f"{loc}.min", f"expected min < max, got {lo} and {hi}")
     cost = None
     if "cost" in alloc:
-        cost = parse_cost(r, alloc["cost"], f"{loc}.cost", costs[_kind(name)])
+        cost = parse_cost(r, alloc["cost"], f"{loc}.cost", costs[source_kind(name)])
     return {"locked": lock, "min_band": lo, "max_band": hi, "cost": cost}
-
-
-def _kind(name: str) -> str:
-    return "linear" if name.startswith("delta") else "angular"
 
 
 def _parse_band(r: Reader, name: str, entry: dict, defaults: dict, rail) -> Tolerance:
@@ -185,9 +134,10 @@ def _parse_band(r: Reader, name: str, entry: dict, defaults: dict, rail) -> Tole
             r.fail(loc, "give 'shift' or 'shift_fraction', not both")
         shift = r.number(entry, "shift_fraction", loc) * 0.5 * (hi - lo)
     tol = Tolerance(name, lo, hi, dist, coverage, shift)
-    if not lo < tol.mean < hi:
+    if not lo < tol.process_mean < hi:
         r.fail(
-            f"{loc}.shift", f"mean shift puts the mean at {tol.mean:g}, outside [{lo:g}, {hi:g}]"
+            f"{loc}.shift",
+            f"mean shift puts the process mean at {tol.process_mean:g}, outside [{lo:g}, {hi:g}]",
         )
     return tol
 
@@ -230,27 +180,12 @@ def _parse_profile(r: Reader, name, entry, defaults, rail) -> Tolerance:
 
 
 def _read_table(r: Reader, entry, loc, rail) -> np.ndarray:
-    rel = r.string(entry, "table", loc)
-    path = Path(r.path).parent / rel
-    where = f"{loc}.table ({path})"
+    path = Path(r.path).parent / r.string(entry, "table", loc)
     try:
-        df = read_numeric_csv(path, ("position_mm", "value"), required=("position_mm", "value"))
+        return read_rail_table(path, rail.travel_mm)
     except TolallocError as exc:
         column = f"column {exc.key}: " if exc.key else ""
-        r.fail(where, f"{column}{exc.detail}")
-    table = df[["position_mm", "value"]].to_numpy()
-    if len(table) < 2:
-        r.fail(where, "expected at least two rows of position_mm, value")
-    if np.any(np.diff(table[:, 0]) <= 0):
-        r.fail(where, "expected strictly increasing position_mm")
-    lo, hi = rail.travel_mm
-    if table[0, 0] > lo or table[-1, 0] < hi:
-        r.fail(
-            where,
-            f"covers {table[0, 0]:g} to {table[-1, 0]:g} mm but the rail travels "
-            f"{lo:g} to {hi:g} mm; the table must cover the whole travel",
-        )
-    return table
+        r.fail(f"{loc}.table ({path})", f"{column}{exc.detail}")
 
 
 def parse_tolerances(r: Reader, doc: dict, sources, rail=None) -> dict[str, Tolerance]:

@@ -1,14 +1,16 @@
 // Click a header to sort its table; click again to reverse. A cell sorts by its
 // data-value if it has one, else by the numbers in its text, compared in order
-// ("0, 0, 140" as a vector; "+-10" and "\u00b110" as 10; "< 0.001" as 0.001;
-// a typographic minus as a minus), else as text. Cells without a number sort
+// when it starts with one ("0, 0, 140" as a vector; "+-10" and "\u00b110" as 10;
+// "< 0.001" as 0.001; a typographic minus as a minus), else as text. Cells without a number sort
 // after those with one, whichever the direction, so "-" never leads a column.
 (function () {
   var NUMBER = /[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?/g;
+  var LEADS = /^[\s<>~(]*[-+]?\.?\d/;
   function key(cell) {
     var text = cell.dataset.value !== undefined ? cell.dataset.value : cell.textContent.trim();
     var clean = text.replace(/\u2212/g, "-").replace(/\+-|\u00b1/g, " ").replace(/\u00d710\^?/g, "e");
-    var found = clean.match(NUMBER);
+    // A cell is a number when it starts with one ("delta12x" is a name, not 12).
+    var found = LEADS.test(clean) ? clean.match(NUMBER) : null;
     if (!found) return { nums: null, text: text };
     return { nums: found.map(Number), text: text };
   }

@@ -1,0 +1,282 @@
+"""The allocation's surrogate: the linearised stack of a study and the convex
+problem of the cheapest bands whose stack meets the budget at every field point.
+
+For every field point and direction (a row r), in drawing units:
+
+    rss:  coverage * || [a_ri c_i T_i]_free , [a_ri sigma_i]_locked ||_2 + |m_r| <= s * B_r
+    wc:   sum_free |a_ri| T_i + sum_locked |a_ri| t_i + |m_r| <= s * B_r
+
+with a the first-order sensitivities (px per drawing unit), T the free
+half-widths, c_i = sigma_i / t_i from each source's distribution, t_i and
+sigma_i a locked source's half-width and standard deviation, m_r the stack of
+mean shifts, fixed values and measured rail tables, B the budget and s the surrogate scale. Every
+source's mean, half-width and spread comes from
+:func:`tolalloc.analysis.moments.source_bands`, the rail tables' shift from
+:func:`~tolalloc.analysis.moments.rail_table_shift_px`. The budget is a cvxpy
+Parameter, so a sweep or the bisection on s re-solves without recompiling
+(DPP). Solved with Clarabel.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import cvxpy as cp
+import numpy as np
+
+from tolalloc import arguments
+from tolalloc.analysis.moments import rail_table_shift_px, source_bands
+from tolalloc.analysis.sensitivity import jacobian_px
+from tolalloc.errors import InfeasibleBudget, NumericalError, StudyError
+
+METHODS = ("rss", "wc")
+SOLVER = cp.CLARABEL
+#: Clarabel's default duality gap (1e-8) leaves ~1e-5 relative in the bands;
+#: allocations are compared with closed forms to 1e-4, so ask for more. Warm
+#: starts from the previous budget's solution stall Clarabel on some budgets
+#: ("inaccurate"); DPP's reuse of the compiled problem does not need them.
+SOLVER_OPTIONS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "warm_start": False}
+#: Tight, then Clarabel's defaults, then its defaults started from the last iterate:
+#: on some budgets the first two end "inaccurate" and a warm restart finishes in a few
+#: iterations.
+SOLVER_ATTEMPTS = (SOLVER_OPTIONS, {"warm_start": False}, {"warm_start": True})
+
+
+@dataclass
+class Stackup:
+    """The linearised stack of one study; rows are (field point, direction), R = 2 m.
+
+    Attributes
+    ----------
+    study : Study
+    method : {"rss", "wc"}
+    coverage : float
+        RSS only: the stack is ``coverage`` standard deviations.
+    free, locked : list of str
+        The random sources the allocation sets, and those it keeps (F and K of them).
+    G : ndarray, shape (R, F)
+        px per drawing unit of each free half-width, per row (signed for RSS,
+        absolute for WC).
+    locked_px : ndarray, shape (R, K)
+        Each locked source's term in each row, px, non-negative.
+    spread : ndarray, shape (R,)
+        The locked sources' stack, px: the norm (RSS) or the sum (WC) of ``locked_px``.
+    mean : ndarray, shape (R,)
+        ``|sum_i a_ri mu_i + r_r|``, px: mean shifts and fixed values (``mu`` the
+        actual means for RSS, the worst-case centres for WC, as in
+        :func:`~tolalloc.analysis.stacks.stacks`) and ``r`` the measured rail
+        tables' shift of the row's point.
+    direction, point : ndarray of int, shape (R,)
+        0 for x, 1 for y; the field point's index.
+    lower, upper : ndarray, shape (F,)
+        Bounds on the free half-widths, drawing units.
+    current : ndarray, shape (F,)
+        The free sources' current half-widths, drawing units.
+    """
+
+    study: object
+    method: str
+    coverage: float
+    free: list[str]
+    locked: list[str]
+    G: np.ndarray
+    locked_px: np.ndarray
+    spread: np.ndarray
+    mean: np.ndarray
+    direction: np.ndarray
+    point: np.ndarray
+    lower: np.ndarray
+    upper: np.ndarray
+    current: np.ndarray
+
+    @classmethod
+    def of(cls, study, method: str, coverage: float) -> Stackup:
+        """The stack of ``study`` by ``method`` (``"rss"`` or ``"wc"``) at ``coverage``.
+
+        Raises
+        ------
+        ParameterError
+            ``method`` is not ``"rss"`` or ``"wc"``, or ``coverage`` is not positive.
+        StudyError
+            A source's ``max`` does not exceed its effective ``min``.
+        """
+        method = arguments.choice("method", method, METHODS)
+        coverage = arguments.positive_number("coverage", coverage, " of standard deviations")
+        J = jacobian_px(study)  # (2, m, S)
+        m = J.shape[1]
+        A = J.reshape(2 * m, -1)  # rows: x at every point, then y
+        bands = source_bands(study)
+        half, sigma = bands.half, bands.sigma
+        # The mean term as the first-order stacks have it: the actual means (RSS) or
+        # the worst-case range's centres (WC), plus the measured rail tables' shift.
+        centre = bands.mean if method == "rss" else bands.centre
+        mean = np.abs(A @ centre + rail_table_shift_px(study).reshape(-1))
+        col = {s: i for i, s in enumerate(study.sources)}
+        names = [s for s in study.sources if s in study.tolerances and study.tolerances[s].random]
+        free = [s for s in names if not study.tolerances[s].locked]
+        locked = [s for s in names if study.tolerances[s].locked]
+        fi, li = [col[s] for s in free], [col[s] for s in locked]
+        if method == "rss":
+            G = coverage * A[:, fi] * (sigma[fi] / half[fi])
+            locked_px = np.abs(coverage * A[:, li] * sigma[li])
+            spread = np.sqrt(np.sum(locked_px**2, axis=1))
+        else:
+            G = np.abs(A[:, fi])
+            locked_px = np.abs(A[:, li]) * half[li]
+            spread = np.sum(locked_px, axis=1)
+        lower, upper = _bounds(study, free)
+        return cls(
+            study=study,
+            method=method,
+            coverage=coverage,
+            free=free,
+            locked=locked,
+            G=G,
+            locked_px=locked_px,
+            spread=spread,
+            mean=mean,
+            direction=np.repeat([0, 1], m),
+            point=np.tile(np.arange(m), 2),
+            lower=lower,
+            upper=upper,
+            current=half[fi],
+        )
+
+    def stack(self, T) -> np.ndarray:
+        """The stack of every row (px, shape (R,)) for free half-widths ``T`` (shape (F,))."""
+        if self.method == "rss":
+            return np.sqrt(np.sum((self.G * T) ** 2, axis=1) + self.spread**2) + self.mean
+        return self.G @ T + self.spread + self.mean
+
+    def slack(self, T, budget_px) -> np.ndarray:
+        """How far each row's stack exceeds its budget (px, shape (R,); <= 0 where it fits)."""
+        return self.stack(T) - np.asarray(budget_px)[self.direction]
+
+    def within_bounds(self, T) -> bool:
+        """Whether free half-widths ``T`` lie within ``[lower, upper]`` (to rounding)."""
+        T = np.asarray(T, dtype=float)
+        return bool(np.all(T >= self.lower * (1 - 1e-12)) and np.all(T <= self.upper * (1 + 1e-12)))
+
+
+def _bounds(study, free):
+    """Lower and upper half-width of each free source (drawing units, shape (F,) each).
+
+    A source's ``min`` (default: one drawing step) and ``max`` (default:
+    ``loosest_factor`` times its current band); the lower bound also keeps a
+    shifted mean strictly inside its band.
+    """
+    settings = study.allocation
+    lower, upper = [], []
+    for name, kind in zip(study.sources, study.kinds, strict=True):
+        if name not in free:
+            continue
+        tol = study.tolerances[name]
+        lo = tol.min_band if tol.min_band is not None else settings.step(kind)
+        lo = max(lo, abs(tol.shift) * (1 + 1e-9))
+        hi = tol.max_band if tol.max_band is not None else settings.loosest_factor * tol.half_width
+        if hi <= lo:
+            raise StudyError(
+                f"max ({hi:g}) must exceed min ({lo:g})", str(study.path), f"[tolerances] {name}"
+            )
+        lower.append(lo)
+        upper.append(hi)
+    return np.array(lower), np.array(upper)
+
+
+class Surrogate:
+    """The convex surrogate problem, compiled once, re-solved per budget.
+
+    The variables are the bands relative to their current values (``T = T0 x``),
+    so that every variable, and every cone's auxiliary variable, is near 1:
+    in raw drawing units Clarabel stalls ("inaccurate") on some budgets.
+    """
+
+    def __init__(self, stackup: Stackup):
+        self.s = s = stackup
+        study, T0 = s.study, s.current
+        self.budget = cp.Parameter(2, nonneg=True, name="budget_px")
+        self.x = cp.Variable(len(s.free), name="band_over_current")
+        E = np.eye(2)[s.direction]  # (R, 2): picks each row's budget
+        rhs = E @ self.budget - s.mean
+        G = s.G * T0
+        if s.method == "rss":
+            lhs = cp.norm(cp.hstack([G @ cp.diag(self.x), s.spread[:, None]]), 2, axis=1)
+        else:
+            lhs = G @ self.x + s.spread
+        self.constraints = [lhs <= rhs, self.x >= s.lower / T0, self.x <= s.upper / T0]
+        cost = sum(study.cost_of(n).expression(self.x[i], T0[i]) for i, n in enumerate(s.free))
+        self.problem = cp.Problem(cp.Minimize(cost), self.constraints)
+
+    def solve(self, budget_px) -> np.ndarray:
+        """Optimal free half-widths (drawing units, shape (F,)) for a budget ``(x_px, y_px)``.
+
+        Raises
+        ------
+        InfeasibleBudget
+            Even the tightest bounds exceed the budget somewhere.
+        NumericalError
+            The solver did not reach an optimum.
+        """
+        budget_px = np.asarray(budget_px, dtype=float)
+        if np.any(self.s.slack(self.s.lower, budget_px) > 0):
+            raise InfeasibleBudget(explain_infeasible(self.s, budget_px))
+        self.budget.value = budget_px
+        status, cause = None, None
+        for options in SOLVER_ATTEMPTS:
+            try:
+                with warnings.catch_warnings():  # an inaccurate status is handled below
+                    warnings.filterwarnings("ignore", "Solution may be inaccurate")
+                    self.problem.solve(solver=SOLVER, **options)
+                status = self.problem.status
+            except cp.SolverError as exc:
+                status, cause = "solver error", exc
+            if status == cp.OPTIMAL:
+                return np.clip(self.x.value * self.s.current, self.s.lower, self.s.upper)
+        raise NumericalError(
+            f"the solver returned {status!r}; no allocation is reported"
+        ) from cause
+
+
+def explain_infeasible(s: Stackup, budget_px, shown: int = 3) -> str:
+    """Which rows cannot be met, and what uses up their budget.
+
+    This is the elastic-slack problem (minimise the total slack added to the
+    budgets, bands within bounds) solved in closed form: every stack grows with
+    every band, so the least slack is at the tightest bounds.
+    """
+    slack = s.slack(s.lower, budget_px)
+    worst = [r for r in np.argsort(-slack)[:shown] if slack[r] > 0]
+    P = s.study.field_mm
+    lines = [
+        f"no allocation within the bounds meets the budget ({budget_px[0]:g} px in x, "
+        f"{budget_px[1]:g} px in y); binding:"
+    ]
+    for r in worst:
+        d, p = "xy"[s.direction[r]], P[s.point[r]]
+        need = budget_px[s.direction[r]] + slack[r]
+        lines.append(
+            f"  {d} at ({p[0]:g}, {p[1]:g}) mm needs {need:.3g} px; "
+            + ", ".join(_users(s, r, s.lower))
+        )
+    return "\n".join(lines)
+
+
+def _users(s: Stackup, r: int, T, shown: int = 4) -> list[str]:
+    """The sources that use up row r: locked at their band, free at ``T``."""
+    study = s.study
+    parts = []
+    for k, name in enumerate(s.locked):
+        t = study.tolerances[name].half_width
+        parts.append((s.locked_px[r, k], name, "locked", t))
+    for i, name in enumerate(s.free):
+        how = "at its min" if np.isclose(T[i], s.lower[i]) else "free"
+        parts.append((abs(s.G[r, i]) * T[i], name, how, T[i]))
+    parts.sort(key=lambda p: -p[0])
+    out = [
+        f"{name} ({how}, {t:g} {study.drawing_units(name)}) {a:.3g} px"
+        for a, name, how, t in parts[:shown]
+    ]
+    if s.mean[r] > 0:
+        out.append(f"mean shifts and fixed values {s.mean[r]:.3g} px")
+    return out

@@ -1,0 +1,108 @@
+"""Checks of the Python API's arguments, each raising a :class:`ParameterError`
+that names the parameter (the CLI translates the name to its flag).
+
+The checks reject what would otherwise be silently reinterpreted: ``True`` as
+1 sample, ``2.5`` machines, a 0 replaced by a default, a negative seed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Iterable
+from numbers import Integral, Real
+
+import numpy as np
+
+from tolalloc.errors import ParameterError
+
+
+def _is_int(value) -> bool:
+    return isinstance(value, Integral) and not isinstance(value, bool)
+
+
+def positive_int(parameter: str, value) -> int:
+    """``value`` as an int, which must be a whole number >= 1 (not a bool, not a float)."""
+    if not _is_int(value) or value < 1:
+        raise ParameterError(parameter, f"expected a positive whole number, got {value!r}")
+    return int(value)
+
+
+def seed(parameter: str, value) -> int:
+    """A random seed: a whole number >= 0 (numpy's SeedSequence takes no negative)."""
+    if not _is_int(value) or value < 0:
+        raise ParameterError(parameter, f"expected a whole number >= 0, got {value!r}")
+    return int(value)
+
+
+def power_of_two(parameter: str, value) -> int:
+    """A whole number >= 2 that is a power of two (SALib's Sobol N)."""
+    if not _is_int(value) or value < 2 or value & (value - 1):
+        raise ParameterError(
+            parameter,
+            f"Sobol sampling needs a power of two (e.g. 1024, 4096), got {value!r}",
+        )
+    return int(value)
+
+
+def positive_number(parameter: str, value, unit: str = "") -> float:
+    """A finite real number > 0."""
+    if isinstance(value, bool) or not isinstance(value, Real) or not math.isfinite(value):
+        raise ParameterError(parameter, f"expected a positive number{unit}, got {value!r}")
+    if not value > 0:
+        raise ParameterError(parameter, f"expected a positive number{unit}, got {value!r}")
+    return float(value)
+
+
+def fraction(parameter: str, value) -> float:
+    """A real number strictly between 0 and 1."""
+    if isinstance(value, bool) or not isinstance(value, Real) or not 0 < value < 1:
+        raise ParameterError(parameter, f"expected a fraction between 0 and 1, got {value!r}")
+    return float(value)
+
+
+def choice(parameter: str, value, options: Iterable[str]) -> str:
+    """One of ``options``."""
+    options = tuple(options)
+    if not isinstance(value, str) or value not in options:
+        expected = " or ".join(repr(o) for o in options)
+        raise ParameterError(parameter, f"expected {expected}, got {value!r}")
+    return value
+
+
+def flag(parameter: str, value) -> bool:
+    """A bool (numpy's too), not a truthy string."""
+    if not isinstance(value, bool | np.bool_):
+        raise ParameterError(parameter, f"expected True or False, got {value!r}")
+    return bool(value)
+
+
+def callback(parameter: str, value) -> Callable | None:
+    """None or a callable."""
+    if value is not None and not callable(value):
+        raise ParameterError(parameter, f"expected a function or None, got {value!r}")
+    return value
+
+
+def points(parameter: str, value) -> np.ndarray:
+    """Object points as a float array of shape (m, 2), m >= 1, every value finite (mm)."""
+    try:
+        P = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ParameterError(parameter, "expected numbers x_mm, y_mm, shape (m, 2)") from None
+    if P.ndim != 2 or P.shape[1] != 2 or len(P) == 0 or not np.all(np.isfinite(P)):
+        raise ParameterError(
+            parameter, f"expected finite x_mm, y_mm of shape (m, 2), got shape {P.shape}"
+        )
+    return P
+
+
+def study(value, parameter: str = "study"):
+    """A loaded study (what :func:`tolalloc.load_study` returns), not a path to one.
+
+    Checked by what the analyses use (``model``, ``field_mm``, ``tolerances``),
+    so that this base module imports nothing of ``study/``.
+    """
+    if not all(hasattr(value, a) for a in ("model", "field_mm", "tolerances")):
+        hint = " (load it with tolalloc.load_study(path))" if isinstance(value, str) else ""
+        raise ParameterError(parameter, f"expected a Study{hint}, got {type(value).__name__}")
+    return value
