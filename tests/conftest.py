@@ -76,3 +76,32 @@ def at_points(paper_text, write_study):
         return tolalloc.load_study(write_study(text, name))
 
     return make
+
+
+# Headless Chromium as the browser tests launch it (Debian's build; no network).
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = [
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+]
+
+#: Standard deviation in x pixels of the object's x translation with band 10 um = 3 sigma.
+TRANSLATION_SIGMA_PX = 10.0 / 3.0 * 1e-3 / 0.0304
+
+
+def one_point_text(paper_text, budget_x_px, tolerances="delta12x = 10\n", budget_y_px=100.0):
+    """The paper machine at one field point (0, 0) with only ``tolerances``: the x error of
+    ``delta12x`` is the object's x translation exactly, so its yield has a closed form."""
+    import re
+
+    text = re.sub(
+        r"\[field\].*?(?=\n\[budget\])", "[field]\npoints = [[0.0, 0.0]]\n", paper_text, flags=re.S
+    )
+    text = text.replace("x_px = 2.0", f"x_px = {budget_x_px!r}")
+    text = text.replace("y_px = 2.0", f"y_px = {budget_y_px!r}")
+    return text[: text.index("[tolerances]")] + "[tolerances]\n" + tolerances

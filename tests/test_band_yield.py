@@ -2,27 +2,20 @@
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 import pytest
+from conftest import TRANSLATION_SIGMA_PX, one_point_text
 from scipy import stats
 
 import tolalloc
 from tolalloc.analysis.band_yield import yield_against_band
 from tolalloc.errors import ParameterError
 
-SIGMA_PX = 10.0 / 3.0 * 1e-3 / 0.0304
-
 
 def one_point(write_study, paper_text, k_sigma=2.5):
-    text = re.sub(
-        r"\[field\].*?(?=\n\[budget\])", "[field]\npoints = [[0.0, 0.0]]\n", paper_text, flags=re.S
+    text = one_point_text(
+        paper_text, k_sigma * TRANSLATION_SIGMA_PX, "delta12x = 10\neps12y = 10\n"
     )
-    text = text.replace("x_px = 2.0", f"x_px = {k_sigma * SIGMA_PX!r}").replace(
-        "y_px = 2.0", "y_px = 100.0"
-    )
-    text = text[: text.index("[tolerances]")] + "[tolerances]\ndelta12x = 10\neps12y = 10\n"
     return tolalloc.load_study(write_study(text))
 
 

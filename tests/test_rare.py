@@ -2,29 +2,21 @@
 
 from __future__ import annotations
 
-import re
-
 import numpy as np
 import pytest
+from conftest import TRANSLATION_SIGMA_PX, one_point_text
 from scipy import stats
 
 import tolalloc
 from tolalloc.analysis.rare import proposal, rare_failure_rate
 from tolalloc.errors import ParameterError
 
-SIGMA_PX = 10.0 / 3.0 * 1e-3 / 0.0304  # band 10 um = 3 sigma; x px per mm = 1 / scan pitch
-
 
 def one_point_study(write_study, paper_text, k_sigma):
     """One linear normal source at one point: P(out) = 2 Phi(-B / sigma) exactly."""
-    text = re.sub(
-        r"\[field\].*?(?=\n\[budget\])", "[field]\npoints = [[0.0, 0.0]]\n", paper_text, flags=re.S
+    return tolalloc.load_study(
+        write_study(one_point_text(paper_text, k_sigma * TRANSLATION_SIGMA_PX))
     )
-    text = text.replace("x_px = 2.0", f"x_px = {k_sigma * SIGMA_PX!r}").replace(
-        "y_px = 2.0", "y_px = 100.0"
-    )
-    text = text[: text.index("[tolerances]")] + "[tolerances]\ndelta12x = 10\n"
-    return tolalloc.load_study(write_study(text))
 
 
 def test_interval_covers_63_ppm_at_its_level(write_study, paper_text):
