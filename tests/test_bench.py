@@ -19,14 +19,25 @@ import pytest
 from tolalloc import studies
 from tolalloc.bench import TARGETS, plain_loop
 
-RATES = ("exact_per_s", "loop_per_s", "linear_per_s", "exact_profiles_per_s", "sampling_per_s")
-RATIOS = ("ratio_exact_loop", "ratio_exact_linear")
+RATES = (
+    "exact_per_s",
+    "loop_per_s",
+    "linear_per_s",
+    "exact_profiles_per_s",
+    "sampling_per_s",
+    "exact_closed_form_per_s",
+    "exact_profiles_kernel_per_s",
+)
+RATIOS = ("ratio_exact_loop", "ratio_exact_linear", "ratio_profiles_exact")
 LONG = (
     "simulate_1e6_peak_mb",
     "simulate_1e6_s",
     "sobol_n4096_s",
     "sobol_n4096_model_s",
     "review_s",
+    "compile_s",
+    "allocate_s",
+    "allocate_cpk133_s",
 )
 
 

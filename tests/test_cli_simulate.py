@@ -127,6 +127,7 @@ def test_a_result_holds_the_stacks_it_is_given(linear):
     stats_ = type("Stats", (), {})()
     stats_.n, stats_.within, stats_.hist, stats_.max = real.samples, real.within, real.hist, [1, 1]
     stats_.moments = type("M", (), {"mean": real.mean_px, "std": real.std_px})()
+    stats_.lengths = None  # no measured lengths in this study
     held = SimulationResult(linear, 0, stats_, given)
     assert held.direction("x")["wc_px"] == 7.0 and held.direction("y")["bender_px"] == 9.0
 

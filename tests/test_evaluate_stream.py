@@ -62,6 +62,7 @@ def test_chunked_reader_equals_the_whole_file_reader(paper, machines, tmp_path):
         "eps56x,bogus\n1,2\n",  # unknown column
         "eps56x\n1\n2\n3\n4\n5\n6\nx\n",  # bad cell in a later chunk: row 7
         "eps56x\n1\n2\n3\nnan\n",
+        "eps56x\n1\n2\n3\n4\n-inf\n",
         "\x00\xff\xfe garbage \x01",
     ],
 )

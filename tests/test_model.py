@@ -180,3 +180,82 @@ def test_profile_kernel_matches_the_numpy_path(paper, spec):
     numpy = model.image_error(static, paper.field_mm, lambda q, extra=None: rail(q, extra))
     for a, b in zip(kernel, numpy, strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_small_angle_series_are_the_library_functions_to_rounding():
+    """Within their ranges the kernel's series give np.sin / np.cos to 1 ulp."""
+    from tolalloc.model import kernels
+
+    for fn, limit in (
+        (kernels._sincos_small, kernels.SMALL_ANGLE),
+        (kernels._sincos_mid, kernels.MID_ANGLE),
+    ):
+        x = np.concatenate([np.linspace(-limit, limit, 2001), np.geomspace(1e-12, limit, 200)])
+        got = np.array([fn(v) for v in x])
+        np.testing.assert_array_max_ulp(got[:, 0], np.sin(x), maxulp=1)
+        np.testing.assert_array_max_ulp(got[:, 1], np.cos(x), maxulp=1)
+
+
+def steep_rail(model, rng, n, period, angle):
+    """Static errors and a rail whose phase offsets and angles leave the series' ranges."""
+    from tolalloc.model.profiles import RailProfiles
+
+    static = random_errors(rng, n, len(model.sources), 0.5, 2e-3)
+    rail = RailProfiles(n, (-500.0, 500.0))
+    rail.add_periodic(0, np.full(n, 0.004), rng.uniform(0, 6, n), period)
+    rail.add_polynomial(4, rng.normal(size=(3, n)) * angle)
+    rail.add_polynomial(5, rng.normal(size=(6, n)) * 1e-4)  # two Horner chunks
+    rail.add_constant(3, np.full(n, angle))
+    return static, rail
+
+
+@pytest.mark.parametrize("spec", [None, CAMERA_RIDES], ids=["paper", "camera_rides"])
+def test_profile_kernel_outside_the_series_ranges(paper, spec, monkeypatch):
+    """Large crossing shifts and rail angles take the library functions: same numbers as numpy.
+
+    A 1 mm lead error is steep enough that numpy's four steps stop 1e-12 short;
+    given eight it converges, as the kernel does on its own.
+    """
+    from tolalloc.model import error_model, kernels
+
+    monkeypatch.setattr(error_model, "NEWTON_STEPS", 8)
+    model = paper.model if spec is None else ErrorModel(as_chain(spec), CAMERA)
+    static, rail = steep_rail(model, np.random.default_rng(12), 30, 1.0, 3 * kernels.SMALL_ANGLE)
+    kernel = model.image_error(static, paper.field_mm, rail)
+    numpy = model.image_error(static, paper.field_mm, lambda q, extra=None: rail(q, extra))
+    for a, b in zip(kernel, numpy, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13)
+
+
+def test_profile_kernel_bits_do_not_depend_on_threads_or_batch(paper):
+    """Each point stops on its own: one machine at a time, or in threads, the same bits."""
+    import numba
+
+    from tolalloc.analysis.sampling import space_for
+
+    space = space_for(paper)
+    machines = space.map(np.random.default_rng(2).random((300, space.dimension)))
+    whole = paper.model.image_error(machines.errors, paper.field_mm, machines.rail)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(1)
+        serial = paper.model.image_error(machines.errors, paper.field_mm, machines.rail)
+    finally:
+        numba.set_num_threads(before)
+    some = space.map(np.random.default_rng(2).random((300, space.dimension))[:7])
+    first = paper.model.image_error(some.errors, paper.field_mm, some.rail)
+    for a, b, c in zip(whole, serial, first, strict=True):
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a[:7], c)
+
+
+def test_kernel_interpolation_is_numpy_interp_to_the_bit():
+    """The kernel's table lookup against np.interp: inside, at every knot, beyond both ends."""
+    from tolalloc.model import kernels
+
+    rng = np.random.default_rng(13)
+    xp = np.sort(rng.uniform(-3.0, 7.0, 9))
+    fp = rng.normal(size=9) / 3.0
+    x = np.concatenate([rng.uniform(-5.0, 9.0, 500), xp, np.nextafter(xp, np.inf)])
+    got = np.array([kernels._interp(v, xp, fp) for v in x])
+    np.testing.assert_array_equal(got, np.interp(x, xp, fp))

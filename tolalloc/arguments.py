@@ -20,11 +20,25 @@ def _is_int(value) -> bool:
     return isinstance(value, Integral) and not isinstance(value, bool)
 
 
+#: The most machines (or Sobol base samples) a run may ask for: beyond it a run would take
+#: years, and numpy's index arithmetic would overflow before it started.
+MAX_SAMPLES = 10**12
+MAX_SOBOL_N = 2**24
+
+
 def positive_int(parameter: str, value) -> int:
     """``value`` as an int, which must be a whole number >= 1 (not a bool, not a float)."""
     if not _is_int(value) or value < 1:
         raise ParameterError(parameter, f"expected a positive whole number, got {value!r}")
     return int(value)
+
+
+def sample_count(parameter: str, value) -> int:
+    """A number of machines: a whole number from 1 to :data:`MAX_SAMPLES`."""
+    value = positive_int(parameter, value)
+    if value > MAX_SAMPLES:
+        raise ParameterError(parameter, f"at most {MAX_SAMPLES:.0e} machines, got {value:.3g}")
+    return value
 
 
 def seed(parameter: str, value) -> int:
@@ -40,6 +54,10 @@ def power_of_two(parameter: str, value) -> int:
         raise ParameterError(
             parameter,
             f"Sobol sampling needs a power of two (e.g. 1024, 4096), got {value!r}",
+        )
+    if value > MAX_SOBOL_N:
+        raise ParameterError(
+            parameter, f"at most 2^{MAX_SOBOL_N.bit_length() - 1} base samples, got {value:.3g}"
         )
     return int(value)
 

@@ -3,7 +3,7 @@
     python -m tolalloc.bench [--quick] [--json]
 
 - ``exact_per_s``: the exact model (fused kernel), sample-points per second on
-  the paper study's 11 x 11 field, errors constant along the rail;
+  the paper study's 12 x 11 field, errors constant along the rail;
 - ``loop_per_s``: the straightforward implementation an engineer would write,
   a Python loop over machines and points with 4x4 numpy products;
 - ``linear_per_s``: the first-order model as one matrix product;
@@ -11,6 +11,11 @@
   (Newton crossing), as the Monte Carlo engine runs it;
 - ``sampling_per_s``: machines per second drawn from the bands (distributions
   and rail profiles scaled into their bands), one 2048-machine block at a time;
+- ``ratio_profiles_exact``: the profile path's rate over the closed form's on the same
+  machines, timed alternately (target >= 0.25);
+- ``compile_s``: the first ``simulate`` in a clean numba cache minus the same warm (target < 8);
+- ``allocate_s``, ``allocate_cpk133_s``: warm wall times of the default allocation and of one
+  at 99.9937 % yield (Cpk 1.33) at 2 px (target < 60), each with its status;
 - ``simulate_1e6_peak_mb``: peak memory of a 10^6-machine ``simulate`` (child process);
 - ``sobol_n4096_s``, ``review_s``: wall times of a Sobol run (N = 2^12) and of ``review``.
 
@@ -23,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import subprocess
 import sys
@@ -157,6 +163,73 @@ def _child(args):
     return wall, max(peak, before) / 1024.0, proc.stdout
 
 
+def profile_vs_exact(study: Study, quick: bool) -> dict:
+    """The profile path against the closed form on the same machines, timed alternately.
+
+    10^4 machines drawn from the study's bands (rail profiles included) over its
+    field; the closed form gets the same error vectors with the rail held
+    constant. The best of each is kept, so drift in this machine's speed hits both.
+    """
+    from tolalloc.analysis.sampling import space_for
+
+    P, model = study.field_mm, study.model
+    n = 10_000
+    space = space_for(study)
+    machines = space.map(np.random.default_rng(2).random((n, space.dimension)))
+    model.image_error(machines.errors[:10], P)  # compile or load both kernels
+    model.image_error(machines.errors, P, machines.rail)
+    closed, profile = [], []
+    for _ in range(5 if quick else 9):
+        closed.append(_best(lambda: model.image_error(machines.errors, P), 1))
+        profile.append(_best(lambda: model.image_error(machines.errors, P, machines.rail), 1))
+    m = len(P)
+    return {
+        "exact_closed_form_per_s": n * m / min(closed),
+        "exact_profiles_kernel_per_s": n * m / min(profile),
+        "ratio_profiles_exact": min(closed) / min(profile),
+    }
+
+
+def compile_seconds(study_path: Path) -> float:
+    """First ``simulate`` in a clean numba cache minus the same command warm, s of wall time."""
+    args = ["simulate", str(study_path), "--samples", "2048", "--json"]
+    with tempfile.TemporaryDirectory() as cache:
+        env = dict(os.environ, NUMBA_CACHE_DIR=cache)
+
+        def wall():
+            t = time.perf_counter()
+            proc = subprocess.run(
+                [sys.executable, "-m", "tolalloc", *args], capture_output=True, text=True, env=env
+            )
+            if proc.returncode != 0:
+                raise RuntimeError(proc.stderr)
+            return time.perf_counter() - t
+
+        cold = wall()
+        warm = min(wall(), wall())
+    return cold - warm
+
+
+def allocation_times(study: Study) -> dict:
+    """Warm wall time of the default allocation, and of 99.9937 % yield (Cpk 1.33) at 2 px,
+    each with its status (a target is met only when the allocation verified)."""
+    from tolalloc.analysis.allocation import allocate
+    from tolalloc.analysis.montecarlo import simulate
+
+    simulate(study, 2048, seed=0)  # compile or load the kernel outside the timing
+    out = {}
+    for key, kw in (
+        ("allocate_s", {}),
+        ("allocate_cpk133_s", {"budget_x": 2.0, "budget_y": 2.0, "yield_target": 0.999937}),
+    ):
+        t = time.perf_counter()
+        result = allocate(study, **kw)
+        out[key] = time.perf_counter() - t
+        out[key.replace("_s", "_status")] = result.status
+        out[key.replace("_s", "_machines")] = sum(a.samples for a in result.attempts)
+    return out
+
+
 def run(quick: bool = False, study_path: Path = PAPER) -> dict:
     from tolalloc.analysis.ranking import sobol
 
@@ -164,6 +237,7 @@ def run(quick: bool = False, study_path: Path = PAPER) -> dict:
     out = {"quick": quick, "study": str(study_path), "field_points": len(study.field_mm)}
     out |= model_rates(study, quick)
     out |= profile_rates(study)
+    out |= profile_vs_exact(study, quick)
     out["ratio_exact_loop"] = out["exact_per_s"] / out["loop_per_s"]
     out["ratio_exact_linear"] = out["exact_per_s"] / out["linear_per_s"]
     out |= {
@@ -172,10 +246,22 @@ def run(quick: bool = False, study_path: Path = PAPER) -> dict:
         "sobol_n4096_s": None,
         "sobol_n4096_model_s": None,
         "review_s": None,
+        "compile_s": None,
+        "allocate_s": None,
+        "allocate_cpk133_s": None,
     }
     if quick:
-        out["skipped"] = ["simulate_1e6_peak_mb", "sobol_n4096_s", "review_s"]
+        out["skipped"] = [
+            "simulate_1e6_peak_mb",
+            "sobol_n4096_s",
+            "review_s",
+            "compile_s",
+            "allocate_s",
+            "allocate_cpk133_s",
+        ]
         return out
+    out["compile_s"] = compile_seconds(study_path)
+    out |= allocation_times(study)
     wall, peak, _ = _child(["simulate", str(study_path), "--samples", "1000000", "--json"])
     out["simulate_1e6_s"], out["simulate_1e6_peak_mb"] = wall, peak
     t = time.perf_counter()
@@ -191,6 +277,11 @@ TARGETS = {
     "ratio_exact_loop": (">=", 300),
     "ratio_exact_linear": (">=", 0.3),
     "simulate_1e6_peak_mb": ("<", 1024),
+    "ratio_profiles_exact": (">=", 0.25),
+    "compile_s": ("<", 8.0),
+    "allocate_cpk133_s": ("<", 60),
+    "review_s": ("<", 8.0),
+    "simulate_1e6_s": ("<", 10.0),
 }
 
 

@@ -187,13 +187,15 @@ def sensitivity(study: StudyArg, as_json: JsonOpt = False, calibration: Calibrat
 
     s = load(study, calibration)
     df = sensitivity_table(s)
-    terms = calibration_table(s)
-    per_source = removed_by_source(terms)
+    calibrated = s.calibration.model != "none"
+    if calibrated:  # a raw study prints exactly today's records
+        terms = calibration_table(s)
+        per_source = removed_by_source(terms)
     removed_keys = ["raw_max_px", "calibrated_max_px", "removed_pct"]
     if as_json:
         keys = ["name", "kind", "direction", "max_abs", "max_abs_px", "share_pct"]
         records = df[keys].to_dict(orient="records")
-        for rec in records:
+        for rec in records if calibrated else ():
             key = (rec["name"], rec["direction"])
             rec.update(per_source.loc[key, removed_keys].to_dict())
             mine = terms[(terms.source == rec["name"]) & (terms.direction == rec["direction"])]
@@ -201,7 +203,6 @@ def sensitivity(study: StudyArg, as_json: JsonOpt = False, calibration: Calibrat
             rec["terms"] = mine[["term", *removed_keys]].to_dict(orient="records")
         emit_json(records)
         return
-    calibrated = s.calibration.model != "none"
     for direction, part in df.groupby("direction", sort=False):
         part = part[part.max_abs > 0].sort_values(["kind", "share_pct"], ascending=[False, False])
         t = Table(title=f"{s.name}: image {direction} sensitivities, max over the field")
@@ -210,7 +211,9 @@ def sensitivity(study: StudyArg, as_json: JsonOpt = False, calibration: Calibrat
         for col in cols:
             t.add_column(col, justify="right" if "S" in col or "%" in col else "left")
         for r in part.itertuples():
-            extra = [f"{per_source.loc[(r.name, direction), 'removed_pct']:.1f}"]
+            extra = (
+                [f"{per_source.loc[(r.name, direction), 'removed_pct']:.1f}"] if calibrated else []
+            )
             t.add_row(
                 r.name,
                 r.kind,
@@ -219,7 +222,7 @@ def sensitivity(study: StudyArg, as_json: JsonOpt = False, calibration: Calibrat
                 f"{r.max_abs_px:.4g}",
                 r.px_unit,
                 f"{r.share_pct:.1f}",
-                *(extra if calibrated else []),
+                *extra,
             )
         out.print(t)
     if calibrated:
@@ -244,15 +247,15 @@ def evaluate(
     as_json: JsonOpt = False,
 ):
     """Exact image error of given machines (error vectors in drawing units)."""
-    from tolalloc.analysis.evaluation import evaluate as run
-    from tolalloc.analysis.evaluation import read_errors, read_points
+    from tolalloc.analysis.evaluation import evaluate_blocks, iter_errors, read_points, write_blocks
 
     s = load_study(study)
-    df = run(s, read_errors(s, errors), read_points(points) if points is not None else None)
-    if as_json:
-        emit_json(df.to_dict(orient="records"))
-    else:
-        df.to_csv(sys.stdout, index=False, float_format="%.9g")
+    pts = read_points(points, s) if points is not None else None
+    # One checking pass first, so that a bad cell deep in the file writes nothing;
+    # then block by block: memory stays bounded however many machines.
+    for _ in iter_errors(s, errors):
+        pass
+    write_blocks(evaluate_blocks(s, iter_errors(s, errors), pts), sys.stdout, as_json=as_json)
 
 
 def parse_samples(text: str):

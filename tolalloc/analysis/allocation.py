@@ -279,7 +279,7 @@ def _options(study, budget_x, budget_y, yield_target, method, samples):
         budget,
         arguments.fraction("yield_target", use["yield_target"]),
         arguments.choice("method", use["method"], METHODS),
-        arguments.positive_int("samples", use["samples"]),
+        arguments.sample_count("samples", use["samples"]),
     )
 
 

@@ -155,7 +155,7 @@ class DaskBackend:
             job, future = pending[0]
             try:
                 result = future.result()
-            except ZeroDivisionError as exc:
+            except _lost_errors() as exc:
                 losses += 1
                 if losses > self.retries:
                     raise TolallocError(

@@ -77,7 +77,7 @@ def yield_against_band(
         ``yield_high`` (95 % Wilson interval).
     """
     arguments.study(study)
-    samples = arguments.positive_int("samples", samples)
+    samples = arguments.sample_count("samples", samples)
     seed = arguments.seed("seed", seed)
     factors = np.array([arguments.positive_number("factors", float(k)) for k in factors])
     allowed = scalable_sources(study)

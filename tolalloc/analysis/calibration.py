@@ -678,10 +678,11 @@ def inspection_errors(
     if fit.fitted and np.any(sigma > 0):
         noise = rng.standard_normal((2, n, len(fit.target.points))) * sigma[:, None, None]
     r = calibrated_errors(study, fit, machines, drift, noise)
-    ends = _split_geometry(fit.judged, mf)
+    ends = split_geometry(fit.judged, mf)
     lengths = length_errors(study.model, cal, ends, r[:, :, mf:]) if cal.measurands else None
     return to_pixels(study, r[:, :, :mf]), (np.zeros((n, 0)) if lengths is None else 1e3 * lengths)
 
 
-def _split_geometry(g: Geometry, start: int) -> Geometry:
+def split_geometry(g: Geometry, start: int) -> Geometry:
+    """The points of ``g`` from index ``start`` on (the measurands' ends after the field)."""
     return Geometry(g.points[start:], g.image[start:], g.q[start:], g.slope[start:])

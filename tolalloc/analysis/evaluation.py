@@ -210,7 +210,7 @@ def iter_errors(study: Study, path, chunk: int = BLOCK) -> Iterator[pd.DataFrame
                         raise StudyError(
                             f"unknown column; expected some of {_short(allowed)}", path, col
                         )
-            yield df.apply(lambda col: _numbers(col, path, first))
+            yield df.apply(_numbers, args=(path, first))
             first += len(df)
     if first == 0:
         raise StudyError("no data rows", path)

@@ -241,7 +241,7 @@ def simulate(
 
     arguments.study(study)
     if not (isinstance(samples, str) and samples == "auto"):
-        samples = arguments.positive_int("samples", samples)
+        samples = arguments.sample_count("samples", samples)
     seed = arguments.seed("seed", seed)
     progress = arguments.callback("progress", progress)
     backend = LocalBackend(workers) if backend is None else check_backend(backend)

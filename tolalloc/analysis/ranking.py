@@ -19,6 +19,7 @@ from SALib.analyze import sobol as salib_analyze
 from SALib.sample import sobol as salib_sample
 
 from tolalloc import arguments
+from tolalloc.analysis import calibration
 from tolalloc.analysis.backends import LocalBackend, check_backend
 from tolalloc.analysis.montecarlo import BLOCK_SIZE, pixel_errors
 from tolalloc.analysis.sampling import InputSpace, space_for
@@ -114,14 +115,40 @@ def _unique(items):
 
 
 def model_task(study: Study, point_index: int | None, u: np.ndarray) -> np.ndarray:
-    """Outputs (k, n_outputs) of unit samples ``u``, as a backend runs it."""
-    err = pixel_errors(study, space_for(study).map(u))  # (2, k, m)
+    """Outputs (k, n_outputs) of unit samples ``u``, as a backend runs it.
+
+    A calibrated study's outputs are its residual after calibration, with the
+    target noise and drift at zero (they are not factors of the ranking), and
+    ``combined`` is the worst ratio to every budget that is set, measured
+    lengths included.
+    """
+    machines = space_for(study).map(u)
+    lengths = None
+    if calibration.is_calibrated(study.calibration):
+        err, lengths = _calibrated_outputs(study, machines)
+    else:
+        err = pixel_errors(study, machines)  # (2, k, m)
     if point_index is not None:
         return np.stack([err[0, :, point_index], err[1, :, point_index]])
     budget = np.array([study.budget.x_px, study.budget.y_px])
     worst = np.abs(err).max(axis=2)
     combined = (np.abs(err) / budget[:, None, None]).max(axis=(0, 2))
+    if lengths is not None and lengths.shape[1]:
+        combined = np.maximum(combined, np.abs(lengths).max(axis=1) / study.budget.length_um)
     return np.vstack([worst, combined[None]])
+
+
+def _calibrated_outputs(study: Study, machines) -> tuple[np.ndarray, np.ndarray]:
+    """Residual pixels (2, k, m) at the field and length changes (k, n_lengths), um."""
+    cal = study.calibration
+    fit = calibration.correction_for(study, cal)
+    r = calibration.calibrated_errors(study, fit, machines)
+    mf = len(study.field_mm)
+    lengths = np.zeros((r.shape[1], 0))
+    if cal.measurands:
+        ends = calibration.split_geometry(fit.judged, mf)
+        lengths = 1e3 * calibration.length_errors(study.model, cal, ends, r[:, :, mf:])
+    return calibration.to_pixels(study, r[:, :, :mf]), lengths
 
 
 def study_model(

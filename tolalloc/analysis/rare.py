@@ -176,7 +176,7 @@ def rare_failure_rate(
     RareEstimate
     """
     arguments.study(study)
-    samples = arguments.positive_int("samples", samples)
+    samples = arguments.sample_count("samples", samples)
     seed = arguments.seed("seed", seed)
     if components is not None:
         components = arguments.positive_int("components", components)

@@ -103,6 +103,8 @@ class Stackup:
         """
         method = arguments.choice("method", method, METHODS)
         coverage = arguments.positive_number("coverage", coverage, " of standard deviations")
+        if study.calibration.model != "none":
+            return cls._calibrated(study, method, coverage)
         J = jacobian_px(study)  # (2, m, S)
         m = J.shape[1]
         A = J.reshape(2 * m, -1)  # rows: x at every point, then y
@@ -143,6 +145,70 @@ class Stackup:
             current=half[fi],
         )
 
+    @classmethod
+    def _calibrated(cls, study, method: str, coverage: float) -> Stackup:
+        """The stack of the residual after the study's calibration (profiles expanded).
+
+        RSS: ``coverage * sqrt(sum (A_i c_i T_i)^2 + fixed_var) + |mean|`` with
+        :func:`tolalloc.analysis.calibration.surrogate_terms`; ``fixed_var``
+        holds the locked sources, the profile terms, drift and target noise.
+        WC: ``sum |A_i| T_i`` plus the other columns at their half-bands and the
+        noise at ``coverage`` standard deviations.
+        """
+        from tolalloc.analysis import calibration  # it imports sensitivity
+
+        bands = source_bands(study)
+        half, sigma = bands.half, bands.sigma
+        col = {s: i for i, s in enumerate(study.sources)}
+        names = [s for s in study.sources if s in study.tolerances and study.tolerances[s].random]
+        free = [s for s in names if not study.tolerances[s].locked]
+        locked = [s for s in names if study.tolerances[s].locked]
+        for name in free:
+            if study.tolerances[name].profile not in (None, "constant"):
+                raise StudyError(
+                    "a rail profile must be locked to allocate after calibration",
+                    str(study.path),
+                    f"[tolerances] {name}",
+                )
+        fo = calibration.first_order(study, study.calibration)
+        A, fixed_var, mean = calibration.surrogate_terms(study, fo, free)
+        R = calibration.to_pixels(study, fo.R)
+        R = R.reshape(-1, R.shape[-1])  # (2 m, K): x rows, then y
+        cols = fo.columns
+        groups = [[k for k, c in enumerate(cols.sources) if c == s] for s in locked]
+        fi = [col[s] for s in free]
+        locked_px = _locked_terms(R, cols, groups, method, coverage)
+        if method == "rss":
+            G = coverage * A * (sigma[fi] / half[fi])
+            spread = coverage * np.sqrt(fixed_var)
+        else:
+            G = np.abs(A)
+            band_half = np.sqrt(np.diag(cols.band))
+            rest = np.setdiff1d(np.arange(len(cols.names)), [cols.names.index(s) for s in free])
+            noise = calibration.to_pixels(
+                study, calibration.to_pixels(study, fo.noise).transpose(2, 3, 0, 1)
+            )
+            noise_sd = np.sqrt(np.einsum("dmdm->dm", noise)).reshape(-1)
+            spread = np.abs(R[:, rest]) @ band_half[rest] + coverage * noise_sd
+        lower, upper = _bounds(study, free)
+        m = len(study.field_mm)
+        return cls(
+            study=study,
+            method=method,
+            coverage=coverage,
+            free=free,
+            locked=locked,
+            G=G,
+            locked_px=locked_px,
+            spread=spread,
+            mean=np.abs(mean),
+            direction=np.repeat([0, 1], m),
+            point=np.tile(np.arange(m), 2),
+            lower=lower,
+            upper=upper,
+            current=half[fi],
+        )
+
     def stack(self, T) -> np.ndarray:
         """The stack of every row (px, shape (R,)) for free half-widths ``T`` (shape (F,))."""
         if self.method == "rss":
@@ -157,6 +223,21 @@ class Stackup:
         """Whether free half-widths ``T`` lie within ``[lower, upper]`` (to rounding)."""
         T = np.asarray(T, dtype=float)
         return bool(np.all(T >= self.lower * (1 - 1e-12)) and np.all(T <= self.upper * (1 + 1e-12)))
+
+
+def _locked_terms(R, cols, groups, method: str, coverage: float) -> np.ndarray:
+    """Each locked source's calibrated term per row, px, shape (R, K).
+
+    A source's columns (a profile: all its terms) together: RSS ``coverage``
+    standard deviations, WC the sum of ``|R_k|`` times each column's half-band.
+    """
+    if not groups:
+        return np.zeros((len(R), 0))
+    if method == "rss":
+        var = [np.einsum("rk,kl,rl->r", R[:, g], cols.cov[np.ix_(g, g)], R[:, g]) for g in groups]
+        return coverage * np.sqrt(np.column_stack(var))
+    half = np.sqrt(np.diag(cols.band))
+    return np.column_stack([np.abs(R[:, g]) @ half[g] for g in groups])
 
 
 def _bounds(study, free):

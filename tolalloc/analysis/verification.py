@@ -11,7 +11,8 @@ A verification decides ``yield >= target`` and may stop as soon as it is sure:
   below, and stops *undecided* (the design is reported unverified) at a maximum
   sample size: :data:`SEQUENTIAL` ``["multiple"]`` times the machines a flawless
   design needs to pass (:func:`~tolalloc.analysis.sequential.samples_needed`),
-  at least the ``samples`` asked for, at most ``["cap"]`` unless more are asked.
+  or the ``samples`` asked for if more (where the multiple exceeds ``["cap"]``,
+  importance sampling is used instead).
   **Error rate**: the chance of passing a design whose true yield is below
   target is at most ``alpha`` (default 0.05), and so is the chance of failing one
   above it, however early the run stops (Ville's inequality; exact, no
@@ -25,7 +26,9 @@ A verification decides ``yield >= target`` and may stop as soon as it is sure:
   rate's normal interval at level ``1 - alpha / looks`` is below
   ``1 - target`` and fails when its lower end is above it (Bonferroni over the
   looks), and decides nothing while fewer than ``RARE["min_ess"]`` effective
-  failing samples were seen. **Error rate**: at most ``alpha`` for either wrong
+  failing samples were seen (the normal interval means little below that; a design
+  so safe that every weight underflows, beyond about 38 standard deviations, is
+  therefore left undecided). **Error rate**: at most ``alpha`` for either wrong
   verdict, to the accuracy of the normal approximation of the weighted mean.
 
 Either way the verdict depends only on the seed: looks are at fixed block
@@ -41,14 +44,33 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy import stats
 
 from tolalloc.analysis.backends import LocalBackend, check_backend
-from tolalloc.analysis.montecarlo import BLOCK_SIZE, block_sizes, block_task, simulate
+from tolalloc.analysis.montecarlo import (
+    BLOCK_SIZE,
+    Progress,
+    block_sizes,
+    block_task,
+    simulate,
+)
 from tolalloc.analysis.rare import RareEstimate, rare_failure_rate
-from tolalloc.analysis.sequential import FAIL, PASS, UNDECIDED, SequentialTest, samples_needed
+from tolalloc.analysis.sequential import (
+    FAIL,
+    PASS,
+    UNDECIDED,
+    SequentialTest,
+    SequentialVerdict,
+    samples_needed,
+)
+
+if TYPE_CHECKING:
+    from tolalloc.analysis.backends import DaskBackend
+    from tolalloc.analysis.results import SimulationResult
+    from tolalloc.study.loader import Study
 
 #: Sequential Monte Carlo: the error rate, the maximum sample size as a multiple of
 #: ``samples_needed(target, alpha)``, and its cap (machines).
@@ -166,16 +188,18 @@ class Plan:
 def plan(target: float, samples: int, alpha: float = SEQUENTIAL["alpha"]) -> Plan:
     """The method and maximum sample size for ``target`` (yield) given ``samples`` asked.
 
-    Sequential Monte Carlo runs at most ``max(samples, min(multiple * needed, cap))``
-    machines, rounded up to whole blocks; importance sampling at most
-    ``max(samples, RARE["samples"] * growth ** (looks - 1))``.
+    Sequential Monte Carlo runs at most ``max(samples, multiple * needed)`` machines,
+    rounded up to whole blocks (``needed = samples_needed(target, alpha)``); where
+    ``1 - target`` is below ``RARE["below"]`` or ``multiple * needed`` exceeds the cap,
+    importance sampling runs at most ``max(RARE["samples"] * growth ** (looks - 1),
+    samples)`` machines, rounded up to a whole first look.
     """
     needed = samples_needed(target, alpha)
     sequential = SEQUENTIAL["multiple"] * needed
     if 1.0 - target >= RARE["below"] and sequential <= SEQUENTIAL["cap"]:
         most = max(samples, sequential)
         return Plan(SEQUENTIAL_MC, BLOCK_SIZE * math.ceil(most / BLOCK_SIZE))
-    return Plan(IMPORTANCE, max(samples, _rare_sizes(samples)[-1]))
+    return Plan(IMPORTANCE, _rare_sizes(samples)[-1])
 
 
 def _rare_sizes(samples: int) -> list[int]:
@@ -202,8 +226,13 @@ class _Replay:
 
 
 def sequential(
-    study, seed: int, max_samples: int, alpha=SEQUENTIAL["alpha"], progress=None, backend=None
-):
+    study: Study,
+    seed: int,
+    max_samples: int,
+    alpha: float = SEQUENTIAL["alpha"],
+    progress: Progress | None = None,
+    backend: LocalBackend | DaskBackend | None = None,
+) -> tuple[SimulationResult, SequentialVerdict]:
     """Monte Carlo blocks in block order, looked at after each, until a verdict.
 
     Parameters
@@ -247,8 +276,13 @@ def sequential(
 
 
 def importance(
-    study, seed: int, samples: int, alpha=SEQUENTIAL["alpha"], progress=None, backend=None
-):
+    study: Study,
+    seed: int,
+    samples: int,
+    alpha: float = SEQUENTIAL["alpha"],
+    progress: Progress | None = None,
+    backend: LocalBackend | DaskBackend | None = None,
+) -> tuple[RareEstimate, str, tuple[float, float]]:
     """Importance sampling at growing sizes until a verdict (see the module's notes).
 
     Parameters
@@ -300,6 +334,7 @@ def _sums(est: RareEstimate) -> np.ndarray:
 def _pool(sums, z: float):
     """The estimate of pooled sums (95 % interval), and the failure interval at ``z``."""
     n, s1, s2 = sums
+    n, s1, s2 = float(n), float(s1), float(s2)
     p = s1 / n
     se = math.sqrt(max(s2 / n - p * p, 0.0) / n)
     half = stats.norm.ppf(0.975) * se
@@ -405,7 +440,7 @@ class Verifier:
                 scale=scale,
                 budget_px=tuple(float(b) for b in scale * self.budget),
                 cost=self.base.cost(bands),
-                yield_=result.yield_,
+                yield_=float(result.yield_),
                 yield_ci=tuple(float(v) for v in interval),
                 passed=passed,
                 rounded=rounded,

@@ -12,6 +12,8 @@ the object x), ``y`` the along-line coordinate in image-plane mm.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 
 from tolalloc.model.camera import LineScanCamera
@@ -28,6 +30,8 @@ NEWTON_STEPS = 4
 #: Most evaluations of the rail per point in the kernel, which stops each point
 #: once it has converged (three or four evaluations on the paper's rail).
 MAX_PASSES = 8
+#: Fewer machines than this per thread are not worth a thread.
+MIN_MACHINES_PER_THREAD = 64
 
 
 def _as_points(points):
@@ -154,7 +158,25 @@ class ErrorModel:
         packed = rail.packed(extra=errors[:, cols])
         errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
-        return kernels.profile_image_error(errors, frames, imaging, packed, MAX_PASSES)
+        n, m = errors.shape[0], len(imaging.px)
+        out_x, out_y = np.empty((n, m)), np.empty((n, m))
+
+        def rows(bounds):
+            kernels.profile_image_error(
+                errors, frames, imaging, packed, MAX_PASSES, *bounds, out_x, out_y
+            )
+
+        # Contiguous ranges of machines in threads (the kernel releases the GIL);
+        # a machine's numbers do not depend on its range.
+        threads = max(1, min(kernels.threads(), n // MIN_MACHINES_PER_THREAD))
+        edges = np.linspace(0, n, threads + 1).astype(int)
+        ranges = list(zip(edges[:-1], edges[1:], strict=True))
+        if threads == 1:
+            rows(ranges[0])
+        else:
+            with ThreadPoolExecutor(threads) as pool:
+                list(pool.map(rows, ranges))
+        return out_x, out_y
 
     def _kernel(self, errors, points, x_ideal, y_ideal):
         from tolalloc.model import kernels

@@ -17,7 +17,12 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True, inline="always")
+def threads() -> int:
+    """Threads numba would use (``NUMBA_NUM_THREADS``, :func:`numba.set_num_threads`)."""
+    return nb.get_num_threads()
+
+
+@nb.njit(cache=True, nogil=True)
 def _joint(e, o, out):
     """``out = Trans(o + delta) @ Rz @ Ry @ Rx`` for a joint's errors ``e`` (6,)."""
     c0, s0, c1, s1, c2, s2 = (
@@ -42,17 +47,25 @@ def _joint(e, o, out):
         out[r, 3] = o[r] + e[r]
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True)
 def _compose(A, B, tmp):
     """``A = A @ B`` for affine 3x4 blocks (last rows implied)."""
     for r in range(3):
         for k in range(4):
             tmp[r, k] = A[r, 0] * B[0, k] + A[r, 1] * B[1, k] + A[r, 2] * B[2, k]
         tmp[r, 3] += A[r, 3]
-    A[:, :] = tmp
+    _copy(tmp, A)
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True)
+def _copy(src, dst):
+    """``dst[...] = src`` for 3x4 blocks, by loops (slice assignment compiles slowly)."""
+    for r in range(3):
+        for k in range(4):
+            dst[r, k] = src[r, k]
+
+
+@nb.njit(cache=True, nogil=True)
 def _invert(A, out):
     for r in range(3):
         for k in range(3):
@@ -60,11 +73,11 @@ def _invert(A, out):
         out[r, 3] = -(A[0, r] * A[0, 3] + A[1, r] * A[1, 3] + A[2, r] * A[2, 3])
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True)
 def _identity(A):
-    A[:, :] = 0.0
     for r in range(3):
-        A[r, r] = 1.0
+        for k in range(4):
+            A[r, k] = 1.0 if r == k else 0.0
 
 
 @nb.njit(cache=True)
@@ -107,7 +120,7 @@ def _split(e, offsets, n_object, rail, w):
     if rail < n_object:
         _invert(cp_, A)
         _compose(A, op, tmp)
-        B[:, :] = oq
+        _copy(oq, B)
     else:
         _invert(cq, A)
         _invert(cp_, B)
@@ -159,7 +172,7 @@ def image_error(errors, chain, img):
         w = scratch[i]
         _split(errors[i], offsets, n_object, rail, w)
         A, M, tmp = w[6], w[5], w[4]
-        M[:, :] = A
+        _copy(A, M)
         _compose(M, w[7], tmp)  # M = A @ B: the map at q = 0
         L = A
         sign = 1.0 if rail < n_object else -1.0  # camera-side motion enters inverted
@@ -220,13 +233,13 @@ def _at(c, first, length, k):
 
 
 @nb.njit(cache=True, nogil=True)
-def _rail_part(kind, c, first, length, k0, k1, W, anchor, table, part, component):
+def _rail_part(kind, c, first, length, k0, k1, W, anchor, table_x, table_y, part, component):
     """Add part ``part`` of a machine's rail errors at ``W[_Q]`` to its ``component``.
 
     ``c[first : first + length]`` holds the part's coefficients: a series' in
     ``s = k0 q + k1``, constant first; a periodic part's amplitude and phase,
-    wavenumber ``k0``; for a table, columns ``first ... first + length - 1`` of
-    ``table`` (2, T). The loops over the points sit in small functions that index
+    wavenumber ``k0``; for a table, entries ``first ... first + length - 1`` of
+    ``table_x``, ``table_y``. The loops over the points sit in small functions that index
     the scratch ``W`` by row (views would cost reference counting) and vectorise;
     nothing here allocates. A series is summed by Horner's rule four coefficients
     a loop (zeros above its degree change no bit). A periodic part is
@@ -246,10 +259,32 @@ def _rail_part(kind, c, first, length, k0, k1, W, anchor, table, part, component
                 if abs(k0 * (W[_Q, j] - anchor[j])) > MID_ANGLE:
                     W[_ACC, j] = c[first] * np.sin(k0 * W[_Q, j] + c[first + 1])
     else:
-        x, y = table[0, first : first + length], table[1, first : first + length]
+        x, y = table_x[first : first + length], table_y[first : first + length]
         for j in range(W.shape[1]):
-            W[_ACC, j] = np.interp(W[_Q, j], x, y)
+            W[_ACC, j] = _interp(W[_Q, j], x, y)
     _add(W, _ACC, _VALS + component)
+
+
+@nb.njit(cache=True, nogil=True)
+def _interp(x, xp, fp):
+    """``np.interp(x, xp, fp)`` for one ``x``, with numpy's formula (same bits).
+
+    numba's own ``np.interp`` costs seconds of compilation; this is a bisection.
+    """
+    n = xp.shape[0]
+    if x <= xp[0]:
+        return fp[0]
+    if x >= xp[n - 1]:
+        return fp[n - 1]
+    lo, hi = 0, n - 1  # xp[lo] < x < xp[hi]
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    slope = (fp[lo + 1] - fp[lo]) / (xp[lo + 1] - xp[lo])
+    return slope * (x - xp[lo]) + fp[lo]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -337,11 +372,11 @@ def _profile_machine(i, e, chain, img, rail, varies, anchor, trig, w8, work, pas
     # Near the root the camera x is rounding noise of terms up to ``scale``.
     tol = CONVERGED_ULPS * 2.220446049250313e-16 * scale * abs(inv_nominal)
     for k in range(6):
-        W[_VALS + k, :] = rail.constant[i, k]
+        _fill(W, _VALS + k, rail.constant[i, k])
     for k in range(3):
         if not varies[3 + k]:
-            W[_SIN + k, :] = np.sin(rail.constant[i, 3 + k])
-            W[_COS + k, :] = np.cos(rail.constant[i, 3 + k])
+            _fill(W, _SIN + k, np.sin(rail.constant[i, 3 + k]))
+            _fill(W, _COS + k, np.cos(rail.constant[i, 3 + k]))
     for p in range(rail.kinds.shape[0]):
         if rail.kinds[p] == 1:  # sin and cos of k anchor + phase, by the angle-sum rule
             phase = rail.coef[i, rail.coef_start[p] + 1]
@@ -351,8 +386,8 @@ def _profile_machine(i, e, chain, img, rail, varies, anchor, trig, w8, work, pas
                 W[_PER + 2 * p + 1, j] = trig[2 * p + 1, j] * cp - trig[2 * p, j] * sp
     # The record's fields once per machine: reading them costs reference counting.
     kinds, components, starts, lengths = rail.kinds, rail.components, rail.coef_start, rail.coef_len
-    coef = rail.coef[i]
-    table = np.vstack((rail.table_x, rail.table_y))
+    coef, constant = rail.coef[i], rail.constant[i]
+    tx, ty = rail.table_x, rail.table_y
     scales = np.empty((kinds.shape[0], 2))
     for p in range(kinds.shape[0]):
         if kinds[p] == 0:
@@ -362,14 +397,14 @@ def _profile_machine(i, e, chain, img, rail, varies, anchor, trig, w8, work, pas
     for it in range(passes):
         for k in range(6):
             if varies[k]:
-                W[_VALS + k, :] = rail.constant[i, k]
+                _fill(W, _VALS + k, constant[k])
         for p in range(rail.kinds.shape[0]):
             if kinds[p] == 2:
                 first, length = rail.table_start[p], rail.table_len[p]
             else:
                 first, length = starts[p], lengths[p]
             k0, k1, comp = scales[p, 0], scales[p, 1], components[p]
-            _rail_part(kinds[p], coef, first, length, k0, k1, W, anchor, table, p, comp)
+            _rail_part(kinds[p], coef, first, length, k0, k1, W, anchor, tx, ty, p, comp)
         for k in range(3):
             if varies[3 + k]:
                 _angles(W, k)
@@ -435,17 +470,16 @@ def _crossing_pass(W, A, nominal, inv_nominal, tol, camera_side, it, last):
     return remaining
 
 
-#: Machines per task of the parallel loop (a task allocates its scratch once).
-CHUNK = 32
-
-
-@nb.njit(parallel=True, cache=True, error_model="numpy")
-def profile_image_error(errors, chain, img, rail, passes):
-    """Exact image error with rail errors that vary along the travel.
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, out_y):
+    """Exact image error of machines ``start ... stop - 1`` with rail errors along the travel.
 
     The same algorithm as :meth:`tolalloc.model.error_model.ErrorModel._camera_points_along_rail`
     (a Newton step with the profile-free slope, then guarded secant steps), but
-    each point stops once converged (:func:`_profile_machine`).
+    each point stops once converged (:func:`_profile_machine`). Serial and free
+    of the GIL: callers run ranges of machines in threads (a ``parallel=True``
+    loop would add seconds of compilation); each machine's numbers are the same
+    whatever the range.
 
     Parameters
     ----------
@@ -458,38 +492,39 @@ def profile_image_error(errors, chain, img, rail, passes):
         The rail's errors, constant and varying (:meth:`RailProfiles.packed`).
     passes : int
         Most evaluations of the rail per point.
-
-    Returns ``err_x`` (object mm) and ``err_y`` (image-plane mm), each (n, m).
+    start, stop : int
+        The machines (rows of ``errors``) to compute.
+    out_x, out_y : (n, m)
+        Receive ``err_x`` (object mm) and ``err_y`` (image-plane mm) in those rows.
     """
-    n, m, P = errors.shape[0], img.px.shape[0], rail.kinds.shape[0]
-    out_x = np.empty((n, m))
-    out_y = np.empty((n, m))
+    m, P = img.px.shape[0], rail.kinds.shape[0]
     varies = np.zeros(6, dtype=np.bool_)
     for p in range(P):
         varies[rail.components[p]] = True
     # Each point's profile-free crossing anchors the periodic parts' phases.
-    anchor = -(img.x_ideal + img.x_origin) / img.d_nominal
+    anchor = np.empty(m)
+    for j in range(m):
+        anchor[j] = -(img.x_ideal[j] + img.x_origin) / img.d_nominal
     trig = np.empty((2 * P, m))
     for p in range(P):
-        trig[2 * p] = np.sin(rail.wavenumber[p] * anchor)
-        trig[2 * p + 1] = np.cos(rail.wavenumber[p] * anchor)
-    for c in nb.prange((n + CHUNK - 1) // CHUNK):
-        work = np.empty((_PER + 2 * P, m))
-        w8 = np.empty((8, 3, 4))
-        for i in range(c * CHUNK, min(n, (c + 1) * CHUNK)):
-            _profile_machine(
-                i,
-                errors[i],
-                chain,
-                img,
-                rail,
-                varies,
-                anchor,
-                trig,
-                w8,
-                work,
-                passes,
-                out_x[i],
-                out_y[i],
-            )
-    return out_x, out_y
+        for j in range(m):
+            trig[2 * p, j] = np.sin(rail.wavenumber[p] * anchor[j])
+            trig[2 * p + 1, j] = np.cos(rail.wavenumber[p] * anchor[j])
+    work = np.empty((_PER + 2 * P, m))
+    w8 = np.empty((8, 3, 4))
+    for i in range(start, stop):
+        _profile_machine(
+            i,
+            errors[i],
+            chain,
+            img,
+            rail,
+            varies,
+            anchor,
+            trig,
+            w8,
+            work,
+            passes,
+            out_x[i],
+            out_y[i],
+        )

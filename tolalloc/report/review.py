@@ -96,11 +96,17 @@ class Review:
     def calibration_buys(self, share: float = HARMLESS_SHARE) -> dict | None:
         """What the study's calibration buys: raw against calibrated, per source.
 
-        A source (a rail profile: all its terms) is judged by the largest error
-        it gives at its half-band over the field, in pixels, against ``share``
-        of the budget in that direction: it *still binds* when that error after
-        calibration exceeds it in some direction, and calibration *makes it
-        harmless* when the raw error exceeded it and the calibrated one does not.
+        A source (a rail profile: its largest term) is judged by the largest
+        error it gives at its half-band over the field, in pixels, against
+        ``share`` of the budget in that direction: it *still binds* when that
+        error after calibration exceeds it in some direction, and calibration
+        *makes it harmless* when the raw error exceeded it and the calibrated
+        one does not.
+
+        Parameters
+        ----------
+        share : float
+            Fraction of each direction's budget a source's error must exceed to bind.
 
         Returns
         -------
@@ -282,7 +288,7 @@ def run_review(
 
     arguments.study(study)
     # None means the default; a 0 is an error, not a request for the default.
-    samples = DEFAULTS["samples"] if samples is None else arguments.positive_int("samples", samples)
+    samples = DEFAULTS["samples"] if samples is None else arguments.sample_count("samples", samples)
     sobol_samples = (
         DEFAULTS["sobol_samples"]
         if sobol_samples is None
