@@ -119,3 +119,29 @@ def test_output_path_in_unwritable_or_existing(tmp_path):
     assert files.check_output_path(tmp_path / "new" / "deeper" / "f.html", True).name == "f.html"
     with pytest.raises(ParameterError, match="cannot write"):
         files.check_output_path(tmp_path / "f.toml" / "inside.html", True)
+
+
+def test_review_says_when_it_replaced_another_runs_report(
+    cli, paper_text, write_study, monkeypatch
+):
+    import json
+
+    from tolalloc import files as f
+
+    path = write_study(paper_text.replace("samples = 16384", "samples = 2048"))
+    out = path.parent / "r.html"
+    real = f.snapshot
+
+    def and_meanwhile(target):
+        # Another run writes the same report right after this one has started.
+        seen = real(target)
+        out.write_text("<html>the other run</html>")
+        return seen
+
+    monkeypatch.setattr(f, "snapshot", and_meanwhile)
+    args = ["review", str(path), "-o", str(out), "--samples", "2048", "--sobol-samples", "64"]
+    result = cli(*args, "--json")
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["replaced_other_run"] is True
+    assert "<html>the other run</html>" not in out.read_text()

@@ -666,7 +666,7 @@ def review(
     """The design review: every analysis of the study in one self-contained HTML report."""
     import time
 
-    from tolalloc.files import check_output_path, write_atomic
+    from tolalloc.files import check_output_path, snapshot, write_output
     from tolalloc.progress import Steps
     from tolalloc.report.review import run_review
 
@@ -674,12 +674,23 @@ def review(
     s = load(study, calibration)
     path = output if output is not None else Path("reports") / f"{s.name}.html"
     check_output_path(path, overwrite=True, parameter="output")  # before the long run
+    before = snapshot(path)  # to tell, at the end, whether another run replaced it meanwhile
     with Steps("reviewing") as step:
         result = run_review(s, samples, sobol_samples, seed, step)
         step("report")
         html = result.to_html()
-    write_atomic(path, html, overwrite=True)
-    summary = result.to_dict() | {"report": str(path), "wall_s": time.perf_counter() - t0}
+    written = write_output(path, html, overwrite=True, previous=before)
+    summary = result.to_dict() | {
+        "report": str(path),
+        "replaced_other_run": written.replaced_other_run,
+        "wall_s": time.perf_counter() - t0,
+    }
+    if written.replaced_other_run:
+        print(
+            f"warning: {path} was written by another run while this one ran; "
+            "this run's report replaced it",
+            file=sys.stderr,
+        )
     if as_json:
         emit_json(summary)
         return
