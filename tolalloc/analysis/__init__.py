@@ -8,9 +8,9 @@ listed exception: a result's ``plot()`` delegates, at call time, to
 :mod:`tolalloc.report.plots`).
 
 Names are imported on first use, so that ``tolalloc sensitivity`` never loads
-cvxpy or SALib. (``sweep`` is not re-exported here while a submodule has that
-name: importing the module would replace the function on the package; use
-``tolalloc.sweep``.)
+cvxpy or SALib. No submodule is named like a function it exports (the cost
+curve's module is ``cost_curve``, its function ``sweep``): importing the module
+would otherwise replace the function on the package.
 """
 
 from tolalloc.lazy import lazy_exports
@@ -22,6 +22,7 @@ _NAMES = {
     "SobolResult": "tolalloc.analysis.ranking",
     "allocate": "tolalloc.analysis.allocation",
     "AllocationResult": "tolalloc.analysis.allocation",
+    "sweep": "tolalloc.analysis.allocation",
     "evaluate": "tolalloc.analysis.evaluation",
     "validate": "tolalloc.analysis.validation",
     "jacobian_px": "tolalloc.analysis.sensitivity",

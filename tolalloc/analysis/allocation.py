@@ -5,7 +5,7 @@ The steps, each in its own module: the surrogate problem
 (:mod:`~tolalloc.analysis.surrogate`), a bisection on the surrogate's budget
 until the Monte Carlo yield clears the target (:mod:`~tolalloc.analysis.verification`),
 rounding to the drawing steps (:mod:`~tolalloc.analysis.rounding`), and the
-cost curve (:mod:`~tolalloc.analysis.sweep`). This module runs them in order.
+cost curve (:mod:`~tolalloc.analysis.cost_curve`). This module runs them in order.
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING
 import pandas as pd
 
 from tolalloc import arguments
+from tolalloc.analysis.cost_curve import sweep
 from tolalloc.analysis.montecarlo import Progress
 from tolalloc.analysis.rounding import round_down
 from tolalloc.analysis.surrogate import METHODS, Stackup, Surrogate, explain_infeasible
-from tolalloc.analysis.sweep import sweep
 from tolalloc.analysis.verification import Attempt, Trial, Verifier
 from tolalloc.errors import InfeasibleBudget, StudyError
 from tolalloc.study.loader import Budget, Study
