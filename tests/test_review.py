@@ -13,22 +13,13 @@ from html.parser import HTMLParser
 from pathlib import Path
 
 import pytest
+from conftest import CHROMIUM, CHROMIUM_ARGS
 
 import tolalloc
 from tolalloc.report.review import run_review
 
 FAST = [("samples = 16384", "samples = 2048")]
 SECTIONS = ["summary", "machine", "sources", "montecarlo", "allocation", "provenance"]
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-quic",
-    "--no-first-run",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-]
 
 
 class Outline(HTMLParser):

@@ -127,22 +127,8 @@ class Stackup:
             G = np.abs(A[:, fi])
             locked_px = np.abs(A[:, li]) * half[li]
             spread = np.sum(locked_px, axis=1)
-        lower, upper = _bounds(study, free)
-        return cls(
-            study=study,
-            method=method,
-            coverage=coverage,
-            free=free,
-            locked=locked,
-            G=G,
-            locked_px=locked_px,
-            spread=spread,
-            mean=mean,
-            direction=np.repeat([0, 1], m),
-            point=np.tile(np.arange(m), 2),
-            lower=lower,
-            upper=upper,
-            current=half[fi],
+        return cls._assemble(
+            study, method, coverage, free, locked, G, locked_px, spread, mean, half[fi]
         )
 
     @classmethod
@@ -190,6 +176,14 @@ class Stackup:
             )
             noise_sd = np.sqrt(np.einsum("dmdm->dm", noise)).reshape(-1)
             spread = np.abs(R[:, rest]) @ band_half[rest] + coverage * noise_sd
+        return cls._assemble(
+            study, method, coverage, free, locked, G, locked_px, spread, np.abs(mean), half[fi]
+        )
+
+    @classmethod
+    def _assemble(cls, study, method, coverage, free, locked, G, locked_px, spread, mean, current):
+        """The stack from its rows (x rows of every field point, then y), with the bounds
+        and current half-widths of the free sources."""
         lower, upper = _bounds(study, free)
         m = len(study.field_mm)
         return cls(
@@ -201,12 +195,12 @@ class Stackup:
             G=G,
             locked_px=locked_px,
             spread=spread,
-            mean=np.abs(mean),
+            mean=mean,
             direction=np.repeat([0, 1], m),
             point=np.tile(np.arange(m), 2),
             lower=lower,
             upper=upper,
-            current=half[fi],
+            current=current,
         )
 
     def stack(self, T) -> np.ndarray:
