@@ -268,8 +268,9 @@ def test_going_round_the_loop_never_makes_the_drawing_dearer(paper, tmp_path):
     assert again.cost_before == pytest.approx(first.cost)
 
 
-def test_current_bands_that_verify_and_cost_less_are_kept(with_tolerances):
-    """Bands at the unrounded optimum verify; rounding down could only make a proposal dearer."""
+def test_current_bands_off_the_drawing_step_are_not_kept(with_tolerances):
+    """Bands at the unrounded optimum verify and cost less than any rounding, but a
+    drawing states bands on its step: the answer is the rounded proposal."""
     study = linear_study(with_tolerances, "sutherland", 1.5)
     first = allocate(study, 0.8, 0.8, 0.99, "rss", samples=4096, seed=2)
     optimum = first.continuous
@@ -280,11 +281,34 @@ def test_current_bands_that_verify_and_cost_less_are_kept(with_tolerances):
     )
     current = with_tolerances(body, "at_optimum.toml", replace=ONE_POINT)
     again = allocate(current, 0.8, 0.8, 0.99, "rss", samples=4096, seed=2)
-    assert again.kept_current and again.status == "verified"
-    assert again.tolerances == pytest.approx(optimum)
-    assert again.cost == pytest.approx(again.cost_before)
+    assert not again.kept_current and again.status == "verified"
+    assert again.tolerances == again.rounded == first.rounded
+    assert all(t == round(t) for t in again.tolerances.values())
+    assert again.cost > again.cost_before  # dearer, and still the answer
+    assert not any(a.current for a in again.attempts)  # off the step: not even tried
+
+
+def test_current_bands_on_the_step_are_kept_unless_the_proposal_is_cheaper(with_tolerances):
+    """Bands of 1 um on the step, within their bounds, verify at a loose budget but
+    cost far more than the proposal: they are tried and replaced. The proposal
+    allocated again is kept, its last attempt the current bands at the full budget."""
+    body = "".join(
+        f'{s} = {{ band = 1, max = 100, cost = {{ model = "sutherland", B = {b}, k = 1.5 }} }}\n'
+        for s, b in B_COST.items()
+    )
+    tight = _one_point(with_tolerances, body)
+    first = allocate(tight, 1.5, 1.5, 0.99, "rss", samples=2048, seed=2)
+    assert not first.kept_current and first.cost < 0.5 * first.cost_before
+    assert not any(a.current for a in first.attempts)  # the proposal is cheaper: no run
+    from tolalloc.study.revisions import write_revision
+
+    rev = tolalloc.load_study(write_revision(first, tight.path.parent / "revB.toml"))
+    again = allocate(rev, 1.5, 1.5, 0.99, "rss", samples=2048, seed=2)
+    assert again.kept_current and again.tolerances == first.tolerances
+    assert again.cost == again.cost_before == first.cost
     assert again.attempts[-1].current and again.attempts[-1].passed
-    assert again.attempts[-1].scale == 1.0 and again.attempts[-1].budget_px == (0.8, 0.8)
+    assert again.attempts[-1].scale == 1.0 and again.attempts[-1].budget_px == (1.5, 1.5)
+    assert sum(a.rounded for a in again.attempts) == 1  # the proposal itself is not run
 
 
 def _one_point(with_tolerances, body, name="study.toml", extra=()):
@@ -403,13 +427,14 @@ PAPER_LOCKED = {
 
 
 def test_the_cost_curve_counts_the_locked_bands(paper):
-    """Paper study at 2 px: the curve is 19.84 for the free bands plus 14.67 locked."""
+    """Paper study at 2 px: the curve is 19.53 for the free bands plus 14.67 locked (the
+    issue's 19.84 was with the old 5x-current caps; the general tolerances are looser)."""
     df = sweep(paper, 2.0, 3.0, 2)
     locked = _cost_by_hand(paper.path, PAPER_LOCKED)
     assert locked == pytest.approx(14.6667, abs=1e-4)
     stack = Stackup.of(paper, "rss", 3.0)
     free = dict(zip(stack.free, Surrogate(stack).solve((2.0, 2.0)), strict=True))
-    assert _cost_by_hand(paper.path, free) == pytest.approx(19.84, abs=0.01)
+    assert _cost_by_hand(paper.path, free) == pytest.approx(19.53, abs=0.01)
     assert df.cost[0] == pytest.approx(_cost_by_hand(paper.path, free) + locked, rel=1e-9)
 
 

@@ -277,17 +277,29 @@ def test_malformed_entry_names_its_key(case, paper_text, write_study):
     assert key in info.value.key and message in str(info.value), str(info.value)
 
 
-def test_unknown_source_lists_the_chains_sources(paper_text, write_study):
+def test_unknown_source_names_the_chains_joints(paper_text, write_study):
     import tolalloc
     from tolalloc.errors import StudyError
 
     path = write_study(paper_text.replace("delta12x = 10", "delta99x = 10"))
     with pytest.raises(
         StudyError,
-        match=r"delta12x, delta12y, delta12z, eps12x, eps12y, eps12z, "
-        r"\.\.\. \(36 in all\)$",
+        match=r"\[tolerances\] delta99x: unknown source 'delta99x' "
+        r"\(did you mean 'delta\d\dx'\?\); "
+        r"a source is delta or eps, a joint's name and x, y or z, and the chain's joints are "
+        r"12, 23, 23s, 34, 15, 56$",
     ):
         tolalloc.load_study(path)
+
+
+def test_unknown_source_without_joints_lists_the_sources():
+    from tolalloc.study.tolerances import unknown_source
+
+    sources = [f"delta{j}{a}" for j in range(1, 4) for a in "xyz"]
+    assert unknown_source("delta1X", sources) == (
+        "unknown source 'delta1X' (did you mean 'delta1x'?); the chain's sources are "
+        "delta1x, delta1y, delta1z, delta2x, delta2y, delta2z, ... (9 in all)"
+    )
 
 
 def test_allocation_keys_are_read(with_tolerances):

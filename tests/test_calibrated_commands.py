@@ -211,10 +211,14 @@ def test_sobol_outputs_are_the_calibrated_residual(study_text):
         ("polynomial:40", "too few points"),
     ],
 )
-@pytest.mark.parametrize("command", ["simulate", "sensitivity", "sobol", "allocate", "review"])
+@pytest.mark.parametrize(
+    "command", ["simulate", "sensitivity", "sobol", "allocate", "review", "evaluate"]
+)
 def test_bad_calibration_flag(cli, tmp_path, command, value, words):
     out = tmp_path / "r.html"
-    extra = ("-o", out) if command == "review" else ()
+    errors = tmp_path / "errors.csv"
+    errors.write_text("delta12x\n5\n")
+    extra = {"review": ("-o", out), "evaluate": ("--errors", errors)}.get(command, ())
     r = cli(command, ROOT / "studies" / "line_scan_paper.toml", "--calibration", value, *extra)
     assert r.exit_code == 2, r.output
     assert "--calibration" in r.output and words in r.output
@@ -269,6 +273,46 @@ def test_review_says_what_calibration_buys(calibrated):
     assert "What calibration buys" in html and "Calibration: affine." in html
     assert 'id="binds-table"' in html and 'id="fig-raw-simulation"' in html
     assert review.to_dict()["calibration_buys"]["binds"][0] == "delta23sx"
+
+
+def test_calibration_costs_raw_against_calibrated(study_text):
+    """Sources affine calibration removes entirely: calibrated, nothing limits the bands
+    but their upper bounds; raw, the 0.5 px budget does."""
+    from tolalloc.analysis.surrogate import Stackup
+    from tolalloc.report.review import COST_CHECK_SAMPLES, calibration_costs
+
+    tol = "delta34x = 10\ndelta34y = 10\ndelta34z = 10\n"
+    s = tolalloc.load_study(study_text(tol, AFFINE, budget="x_px = 0.5\ny_px = 0.5\n"))
+    costs = calibration_costs(s, None, seed=0)
+    stack = Stackup.of(s, "rss", 3.0)
+    loosest = s.cost(dict(zip(stack.free, stack.upper, strict=True)))
+    assert costs["calibrated"]["first_order"] == pytest.approx(loosest, rel=1e-6)
+    assert costs["calibrated"]["allocated"] is None and costs["calibrated"]["status"] is None
+    # Raw, the bands must tighten: dearer than the loosest (reciprocal costs).
+    raw = costs["raw"]
+    assert raw["first_order"] > 1.05 * loosest
+    assert raw["samples"] == COST_CHECK_SAMPLES and 0.0 < raw["yield"] <= 1.0
+    lo, hi = raw["yield_ci"]
+    assert lo <= raw["yield"] <= hi
+    assert costs["current"] == pytest.approx(s.cost()) and costs["budget_px"] == [0.5, 0.5]
+
+
+def test_review_prices_the_calibration(study_text):
+    """The review's allocation beside the raw first-order optimum, in the JSON and the HTML."""
+    from tolalloc.report.review import run_review
+
+    tol = "delta34x = 10\ndelta34y = 10\ndelta34z = 10\neps56x = 5\n"
+    s = tolalloc.load_study(study_text(tol, AFFINE, budget="x_px = 0.5\ny_px = 0.5\n"))
+    review = run_review(s, samples=2048, sobol_samples=64, seed=0)
+    cost = review.calibration_buys()["cost"]
+    assert cost["calibrated"]["allocated"] == pytest.approx(review.allocation.cost)
+    assert cost["calibrated"]["status"] == review.allocation.status
+    first = review.allocation.attempts[0]
+    assert first.scale == 1.0 and cost["calibrated"]["first_order"] == pytest.approx(first.cost)
+    assert review.to_dict()["calibration_buys"]["cost"] == cost
+    html = review.to_html()
+    assert 'id="calibration-cost-note"' in html and "first-order cost" in html
+    assert "calibration costs" in review.timing
 
 
 def test_raw_review_says_no_calibration(paper):

@@ -346,6 +346,10 @@ def test_target_noise_covariance_is_sigma2_B_AtA_inv_Bt(with_tolerances):
         expected = sigma[d] ** 2 * closed
         np.testing.assert_allclose(got[d, :, d, :], expected, atol=1e-9 * expected.max())
     assert np.abs(got[0, :, 1, :]).max() < 1e-12 * np.abs(got).max()  # directions apart
+    diagonal = fit.noise_variance(sigma)  # the stacks' share, without the (2 m)^2 matrix
+    for d in range(2):
+        expected = sigma[d] ** 2 * np.diag(closed)
+        np.testing.assert_allclose(diagonal[d], expected, rtol=1e-10)
 
     n = 20000
     rng = np.random.default_rng(3)

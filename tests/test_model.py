@@ -227,6 +227,55 @@ def test_profile_kernel_outside_the_series_ranges(paper, spec, monkeypatch):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-13)
 
 
+def test_profile_kernel_beyond_the_travel(paper):
+    """Crossings beyond the series' bounds stop on the step alone: numpy's numbers still."""
+    from tolalloc.model.profiles import RailProfiles
+
+    rng = np.random.default_rng(14)
+    n = 20
+    static = random_errors(rng, n, len(paper.sources), 0.02, 2e-4)
+    rail = RailProfiles(n, (-40.0, 40.0))  # the field reaches |x| = 100 mm: |s| up to 2.5
+    rail.add_polynomial(1, rng.normal(size=(4, n)) * 1e-3)
+    rail.add_polynomial(4, rng.normal(size=(3, n)) * 2e-5)
+    rail.add_periodic(0, np.full(n, 0.004), rng.uniform(0, 6, n), 10.0)
+    kernel = paper.model.image_error(static, paper.field_mm, rail)
+    numpy = paper.model.image_error(static, paper.field_mm, lambda q, extra=None: rail(q, extra))
+    for a, b in zip(kernel, numpy, strict=True):
+        np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_profile_kernel_on_a_steep_series_far_beyond_its_travel():
+    """A slope far from the nominal one: Newton's exact derivative still converges (brentq)."""
+    from tolalloc.model.profiles import RailProfiles
+
+    model = ErrorModel(as_chain(LONG_OBJECT), CAMERA)
+    rng = np.random.default_rng(15)
+    n, S, cols = 3, len(model.sources), model._rail_columns
+    static = random_errors(rng, n, S, 0.02, 2e-4)
+    static[:, cols] = 0.0
+    # delta x = a s^3 over an 80 mm travel: tens of mm at the outer points, slopes over 0.5
+    # there, where the earlier kernel took the nominal slope and had not converged.
+    rail = RailProfiles(n, (-40.0, 40.0))
+    a = np.array([3.0, 2.0, -0.3])
+    rail.add_polynomial(
+        0, np.array([0.0 * a, 0.6 * a, 0.0 * a, 0.4 * a])
+    )  # s^3 = (3 P1 + 2 P3) / 5
+    ex, ey = model.image_error(static, POINTS, rail)
+    for i in range(n):
+
+        def errors_at(q, i=i):
+            # Held beyond +-150 mm (the crossings lie within): brentq's bracket is +-1000.
+            q = np.clip(q, -150.0, 150.0)
+            e = static[i].copy()
+            e[cols] += [np.broadcast_to(c, (n, 1))[i, 0] for c in rail(np.full((n, 1), q))]
+            return e
+
+        for j, p in enumerate(POINTS):
+            rx, ry = reference.image_error(LONG_OBJECT, (72.0, 8.64e-3), errors_at, p, S)
+            assert ex[i, j] == pytest.approx(rx, abs=1e-11)
+            assert ey[i, j] == pytest.approx(ry, abs=1e-11)
+
+
 def test_profile_kernel_bits_do_not_depend_on_threads_or_batch(paper):
     """Each point stops on its own: one machine at a time, or in threads, the same bits."""
     import numba
@@ -247,6 +296,21 @@ def test_profile_kernel_bits_do_not_depend_on_threads_or_batch(paper):
     for a, b, c in zip(whole, serial, first, strict=True):
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(a[:7], c)
+
+
+def test_profile_kernel_bits_do_not_depend_on_the_other_points(paper):
+    """A point's crossing stops on its own tolerance: any subset of the field, the same bits."""
+    from tolalloc.analysis.sampling import space_for
+
+    space = space_for(paper)
+    machines = space.map(np.random.default_rng(3).random((40, space.dimension)))
+    P = paper.field_mm
+    whole = paper.model.image_error(machines.errors, P, machines.rail)
+    order = np.random.default_rng(4).permutation(len(P))
+    for part in (order[:1], order[1:17], order[17:]):
+        some = paper.model.image_error(machines.errors, P[part], machines.rail)
+        for a, b in zip(whole, some, strict=True):
+            np.testing.assert_array_equal(a[:, part], b)
 
 
 def test_kernel_interpolation_is_numpy_interp_to_the_bit():

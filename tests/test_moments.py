@@ -10,12 +10,14 @@ import pytest
 from scipy import stats
 
 from tolalloc.analysis.moments import (
+    frozen_distribution,
     mean_and_std,
     rail_table_shift_px,
     scan_positions,
     source_bands,
 )
 from tolalloc.analysis.sampling import InputSpace
+from tolalloc.study.types import Tolerance
 
 ARCSEC = np.pi / 648000
 N = 2**18
@@ -197,3 +199,52 @@ def test_polynomial_spread_is_the_bound_its_extremes_reach(with_tolerances):
     assert bound == pytest.approx(3 / np.sqrt(3), rel=1e-12)
     assert reach == pytest.approx(bound, rel=0.02)
     assert np.all(v.std(axis=0) <= bound)
+
+
+# Tolerances that share all but one parameter: a cache keyed on too little would
+# hand one of them the other's moments. Zeros of either sign and ints against
+# floats are different keys too (the numbers could differ in the sign of a zero).
+NEIGHBOURS = [
+    Tolerance("delta12x", -10.0, 10.0, "truncnormal"),
+    Tolerance("delta12x", -10.0, 10.0, "truncnormal", shift=2.0),
+    Tolerance("delta12x", -10.0, 10.0, "truncnormal", coverage=2.0),
+    Tolerance("delta12x", -10.0, 12.0, "truncnormal"),
+    Tolerance("delta12x", -12.0, 10.0, "truncnormal"),
+    Tolerance("delta12x", -10.0, 10.0, "normal"),
+    Tolerance("delta12x", -10.0, 10.0, "normal", shift=-3.0),
+    Tolerance("delta12x", -10.0, 10.0, "uniform"),
+    Tolerance("delta12x", -10.0, 10.0, "uniform", shift=1.0),
+    Tolerance("delta12x", -10, 10, "uniform"),
+    Tolerance("delta12x", -10.0, 10.0, "triangular"),
+    Tolerance("delta12x", -10.0, 10.0, "triangular", shift=-0.0),
+    Tolerance("delta12x", -0.0, 4.0, "uniform", shift=0.0),
+    Tolerance("delta12x", 0.0, 4.0, "uniform", shift=-0.0),
+]
+
+
+def scipy_fresh(tol):
+    """The README's semantics, frozen anew on every call."""
+    lo, hi, s = tol.lower, tol.upper, tol.shift
+    if tol.distribution == "uniform":
+        return stats.uniform(loc=lo + s, scale=hi - lo)
+    if tol.distribution == "triangular":
+        return stats.triang(0.5, loc=lo + s, scale=hi - lo)
+    mean, sigma = 0.5 * (lo + hi) + s, 0.5 * (hi - lo) / tol.coverage
+    if tol.distribution == "normal":
+        return stats.norm(mean, sigma)
+    return truncnormal(lo, hi, mean, sigma)
+
+
+def bits(values):
+    return np.asarray(values, dtype=float).view(np.uint64).tolist()
+
+
+@pytest.mark.parametrize("rounds", [1, 2])
+def test_cached_moments_are_freshly_frozen_scipys_bit_for_bit(rounds):
+    """In any order, twice over (the second round from the cache): scipy's numbers exactly."""
+    for _ in range(rounds):
+        for tol in NEIGHBOURS[::-1] + NEIGHBOURS:
+            reference = scipy_fresh(tol)
+            assert bits(mean_and_std(tol)) == bits([reference.mean(), reference.std()]), tol
+            u = np.array([1e-9, 0.25, 0.5, 0.9, 1 - 1e-9])
+            assert bits(frozen_distribution(tol).ppf(u)) == bits(reference.ppf(u)), tol

@@ -241,6 +241,31 @@ def test_rail_profile_values_are_their_closed_forms():
     assert (packed.s_scale, packed.s_offset) == (2.0 / 200.0, -120.0 / 200.0)
 
 
+def test_packed_series_are_the_sum_of_the_parts_and_constants():
+    """The kernel's merged series per component against the rail's own values."""
+    from tolalloc.model.profiles import RailProfiles
+
+    rng = np.random.default_rng(9)
+    n, lo, hi = 5, -40.0, 160.0
+    rail = RailProfiles(n, (lo, hi))
+    rail.add_polynomial(1, rng.normal(size=(4, n)))
+    rail.add_polynomial(1, rng.normal(size=(2, n)))
+    rail.add_polynomial(4, rng.normal(size=(7, n)))
+    rail.add_periodic(0, np.ones(n), np.zeros(n), 7.0)
+    rail.add_constant(1, rng.normal(size=n))
+    extra = rng.normal(size=(n, 6))
+    packed = rail.packed(extra)
+    assert list(packed.poly_degree) == [-1, 3, -1, -1, 6, -1]
+    q = rng.uniform(lo, hi, (n, 9))
+    s = packed.s_scale * q + packed.s_offset
+    values = rail(q, extra)
+    for k in (1, 4):
+        merged = np.stack([np.polyval(packed.poly[i, k, ::-1], s[i]) for i in range(n)])
+        np.testing.assert_allclose(merged, values[k], rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(packed.poly[:, [0, 2, 3, 5]], 0.0)
+    assert np.all(rail.packed().poly_degree == packed.poly_degree)
+
+
 def test_a_rail_of_constants_only_is_the_static_machine(paper):
     """No varying part: the profile kernel's Newton crossing gives the closed form's numbers."""
     from tolalloc.model.profiles import RailProfiles

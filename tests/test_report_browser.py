@@ -15,7 +15,7 @@ from conftest import CHROMIUM_ARGS as ARGS
 import tolalloc
 from tolalloc.report.review import run_review
 
-MAX_PAGES = 10  # the paper study printed on 11 pages, with stranded headings, before
+MAX_PAGES = 8  # 7 now (described sources); 11, with stranded headings, before issue 13
 
 
 def _need(module, what):
@@ -35,12 +35,13 @@ def browser_page(tmp_path_factory):
         if os.environ.get("CI"):
             pytest.fail(reason + "; CI must run it (see .ci/run)")
         pytest.skip(reason)
-    from conftest import PAPER
     from playwright.sync_api import sync_playwright
+    from test_report_drawings import described_text
 
     folder = tmp_path_factory.mktemp("print")
     study_path = folder / "line_scan_paper.toml"
-    study_path.write_text(PAPER.read_text().replace("samples = 16384", "samples = 2048"))
+    # Described sources: the widest tables (description, drawing and note columns).
+    study_path.write_text(described_text())
     review = run_review(tolalloc.load_study(study_path), samples=4096, sobol_samples=64, seed=5)
     html = folder / "report.html"
     html.write_text(review.to_html())
@@ -74,6 +75,8 @@ def test_every_column_of_every_table_sorts_by_value(browser_page):
     page = browser_page
     tables = page.eval_on_selector_all("table.sortable", "els => els.map(e => e.id)")
     assert {"tolerance-table", "ranking-table", "allocation-table", "chain-table"} <= set(tables)
+    heads = page.eval_on_selector_all("#tolerance-table th", "els => els.map(e => e.textContent)")
+    assert {"description", "drawing", "note"} <= set(heads)
     checked = 0
     for table in tables:
         n = page.eval_on_selector_all(f"#{table} thead th", "els => els.length")

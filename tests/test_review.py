@@ -81,7 +81,14 @@ def test_every_section_and_figure_is_there(review_html):
         assert page.ids.get(section) == "section", section
     assert "diff" not in page.ids  # no parent
     figures = {f["id"]: f["svg"] for f in page.figures}
-    assert set(figures) == {"fig-shares", "fig-sobol", "fig-simulation", "fig-bands", "fig-sweep"}
+    assert set(figures) == {
+        "fig-shares",
+        "fig-sobol",
+        "fig-simulation",
+        "fig-band-yield",
+        "fig-bands",
+        "fig-sweep",
+    }
     assert all(n == 1 for n in figures.values()), figures
     for table in (
         "chain-table",
@@ -109,7 +116,7 @@ def test_report_shows_numbers_computed_outside_tolalloc(review_html):
         band = value["band"] if isinstance(value, dict) else value
         spotts = isinstance(value, dict) and value.get("cost", {}).get("model") == "spotts"
         cost += 400.0 / band**2 if spotts else 10.0 / band
-    card = re.search(r'cost \(relative\)</div><div class="v">([^<]+)</div>', html)
+    card = re.search(r'cost \(study cost units\)</div><div class="v">([^<]+)</div>', html)
     assert float(card.group(1)) == pytest.approx(cost, rel=1e-3)
     # Every band as drawn.
     page = Outline(html)
@@ -259,7 +266,7 @@ def test_report_in_a_real_browser(review_html):
             "figure svg",
             "els => els.map(e => e.getBoundingClientRect()).map(r => [r.width, r.height])",
         )
-        assert len(sizes) == 5 and all(w > 100 and h > 100 for w, h in sizes), sizes
+        assert len(sizes) == 6 and all(w > 100 and h > 100 for w, h in sizes), sizes
         names = "#tolerance-table tbody tr td:first-child"
         before = page.eval_on_selector_all(names, "els => els.map(e => e.textContent)")
         page.click("#tolerance-table thead th:nth-child(1)")

@@ -1,10 +1,13 @@
 """Revision files: a written revision reloads as the study the allocation verified
 (asymmetric bands keep their centre, shifts stay where they were verified), bands
 carry their step's decimals, untouched entries keep the parent's text, and the
-``[revision]`` record is the one list of keys the loader accepts."""
+``[revision]`` record is the one list of keys the loader accepts; children get
+names no sibling has, the parent's hash is checked, and the diff names every added,
+removed and changed source (two machines, other units) with no NaN."""
 
 from __future__ import annotations
 
+import json
 import tomllib
 from pathlib import Path
 
@@ -102,6 +105,9 @@ def test_untouched_entries_keep_the_parents_text(paper, tmp_path):
     assert not hasattr(rev, "document")  # the parsed document is not kept
 
 
+COSTS = ["old_cost", "new_cost", "cost_change"]
+
+
 def test_diff_lists_every_change_with_its_cost(with_tolerances):
     from tolalloc.study.revisions import diff
 
@@ -115,20 +121,163 @@ def test_diff_lists_every_change_with_its_cost(with_tolerances):
     assert df.loc["delta56x", "change"] == "removed" and df.loc["eps56y", "change"] == "added"
     assert df.loc["delta15x", "change"] == "added"
     assert df.loc["delta12x", "unit"] == "um" and df.loc["eps15y", "unit"] == "arcsec"
-    # The paper study's default costs: 10 / T for both kinds.
+    # The paper study's default costs: 10 / T for both kinds; no band costs nothing.
     assert df.loc["delta12x", "old_cost"] == pytest.approx(1.0)
     assert df.loc["delta12x", "new_cost"] == pytest.approx(1.25)
     assert df.loc["delta12x", "cost_change"] == pytest.approx(0.25)
     assert df.loc["eps15y", "cost_change"] == pytest.approx(10 / 25 - 10 / 20)
-    assert df.loc[["delta56x"], ["new_band", "new_cost", "cost_change"]].isna().all(axis=None)
-    assert df.loc[["eps56y"], ["old_band", "old_cost", "cost_change"]].isna().all(axis=None)
+    assert df.loc["delta56x", COSTS].tolist() == pytest.approx([2.0, 0.0, -2.0])
+    assert df.loc["eps56y", COSTS].tolist() == pytest.approx([0.0, 10 / 3, 10 / 3])
+    assert df.loc["delta56x", "new_band"] is None and df.loc["eps56y", "old_band"] is None
+    assert not df[COSTS].isna().any(axis=None)
     attrs = diff(a, b).attrs
     assert attrs["old_cost"] == pytest.approx(1.0 + 0.5 + 2.0)
     assert attrs["new_cost"] == pytest.approx(1.25 + 0.4 + 10 / 3 + 1.0)
+    assert attrs["new_cost"] - attrs["old_cost"] == pytest.approx(df.cost_change.sum())
     assert (attrs["old_revision"], attrs["new_revision"]) == ("A", "A")
     assert attrs["old"].endswith("a.toml") and attrs["new"].endswith("b.toml")
+    assert attrs["counts"] == {"tighter": 1, "looser": 1, "removed": 1, "added": 2}
     same = diff(a, a).set_index("name")
-    assert (same.change == "same").all() and len(same) == 4
+    assert (same.change == "same").all() and len(same) == 4 and not same.details.any()
+
+
+def test_diff_sees_centre_distribution_lock_bounds_and_cost(with_tolerances):
+    """A band of the same half-width can still change: each attribute is named."""
+    from tolalloc.study.revisions import diff
+
+    a = with_tolerances(
+        "delta12x = { band = [-5, 8] }\neps15y = 20\ndelta56x = { band = 5, min = 1 }\n"
+        "eps56y = { value = 2 }\ndelta15x = 10\n",
+        "a.toml",
+    )
+    b = with_tolerances(
+        'delta12x = { band = [-4, 9], distribution = "uniform" }\n'
+        "eps15y = { band = 20, lock = true }\ndelta56x = { band = 5, min = 2, max = 9 }\n"
+        'eps56y = { value = 3 }\ndelta15x = { band = 10, cost = { model = "spotts", B = 400 } }\n',
+        "b.toml",
+    )
+    df = diff(a, b).set_index("name")
+    assert (df.change == "changed").all(), df.change
+    assert df.loc["delta12x", "details"] == "centre 1.5 -> 2.5; distribution normal -> uniform"
+    assert df.loc["eps15y", "details"] == "lock false -> true"
+    assert df.loc["delta56x", "details"] == "min 1 -> 2; max none -> 9"
+    assert df.loc["eps56y", "details"] == "centre 2 -> 3"  # a fixed value
+    assert (
+        df.loc["delta15x", "details"] == "cost reciprocal(A = 0, B = 10) -> spotts(A = 0, B = 400)"
+    )
+    assert df.loc["delta15x", COSTS].tolist() == pytest.approx([1.0, 4.0, 3.0])
+    assert (df.loc[["delta12x", "eps15y", "delta56x", "eps56y"], "cost_change"] == 0).all()
+
+
+def test_diff_of_two_machines_lists_what_each_lacks(paper_text, write_study, cli):
+    """Joint 34 renamed 37 and the linear unit in mm: six sources removed, six added,
+    the others compared in the new unit; no NaN in the table or the JSON."""
+    from tolalloc.study.revisions import diff
+
+    a = write_study(paper_text, "a.toml")
+    other = paper_text.replace('name = "34"', 'name = "37"').replace("34", "37")
+    other = other.replace('linear = "um"', 'linear = "mm"')
+    other = other.replace("delta12x = 10\n", "delta12x = 0.01\n")  # the same band, in mm
+    b = write_study(other, "b.toml")
+    df = diff(tolalloc.load_study(a), tolalloc.load_study(b)).set_index("name")
+    gone = [f"{k}34{d}" for k in ("delta", "eps") for d in "xyz"]
+    new = [n.replace("34", "37") for n in gone]
+    assert (df.loc[gone, "change"] == "removed").all() and (df.loc[new, "change"] == "added").all()
+    assert (df.loc[gone, "details"] == "not a source of the new machine").all()
+    np.testing.assert_allclose(df.loc[gone, COSTS].to_numpy(float), [[1.0, 0.0, -1.0]] * 6)
+    np.testing.assert_allclose(df.loc[new, COSTS].to_numpy(float), [[0.0, 1.0, 1.0]] * 6)
+    assert df.loc["delta12x", "old_band"] == pytest.approx(0.01)  # 10 um, in mm
+    assert df.loc["delta12x", "change"] == "changed"
+    assert df.loc["delta12x", "details"] == "unit um -> mm"
+    assert df.loc["eps12x", "change"] == "same" and df.loc["eps12x", "unit"] == "arcsec"
+    assert not df[COSTS].isna().any(axis=None) and len(df) == 36 + 6
+    shown = cli("diff", a, b)
+    assert shown.exit_code == 0 and "nan" not in shown.output.lower()
+    assert "6 added, 6 removed" in shown.output and "delta34x" in shown.output
+    data = json.loads(cli("diff", a, b, "--json").output)  # allow_nan=False: NaN would fail
+    rows = {r["name"]: r for r in data["sources"]}
+    assert rows["delta34x"]["new_band"] is None and rows["delta37x"]["old_band"] is None
+    assert data["counts"]["added"] == 6 and data["parent_check"] is None
+
+
+def _header(name, revision, parent=None, sha=None):
+    text = f'[study]\nname = "{name}"\nrevision = "{revision}"\n'
+    if parent:
+        text += f'parent = "{parent}"\n'
+    return text, (f'[revision]\nparent_sha256 = "{sha}"\n' if sha else "")
+
+
+def _study(paper_text, path, name, revision, parent=None, sha=None):
+    """The paper study as revision ``revision`` named ``name``, written to ``path``."""
+    head, record = _header(name, revision, parent, sha)
+    body = paper_text.split("[units]", 1)[1]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(head + "\n[units]" + body + "\n" + record)
+    return path
+
+
+def test_children_of_one_parent_get_different_names(paper_text, tmp_path):
+    from tolalloc.errors import ParameterError
+    from tolalloc.study.revisions import revision_target
+
+    b = tolalloc.load_study(_study(paper_text, tmp_path / "b.toml", "paper_revB", "B"))
+    out = tmp_path / "out"
+    # No sibling yet: C, in the folder (which need not exist when named with a slash).
+    assert revision_target(b, f"{out}/") == (out / "paper_revC.toml", "C")
+    _study(paper_text, out / "first.toml", "paper_revC", "C")
+    (out / "junk.toml").write_text("not = [toml")  # not a study: takes no name
+    _study(paper_text, out / "other.toml", "another_revD", "D")  # another drawing's D
+    assert revision_target(b, f"{out}/") == (out / "paper_revD.toml", "D")
+    assert revision_target(b, out / "mine.toml") == (out / "mine.toml", "D")
+    # A file of that name blocks the name even when it is no study.
+    (out / "paper_revD.toml").write_text("")
+    assert revision_target(b, f"{out}/") == (out / "paper_revE.toml", "E")
+    # A sibling in the parent's folder counts too.
+    _study(paper_text, tmp_path / "e.toml", "paper_revE", "E")
+    assert revision_target(b, f"{out}/")[1] == "F"
+    with pytest.raises(ParameterError, match="never overwritten") as exc:
+        revision_target(b, out / "first.toml")
+    assert exc.value.parameter == "out"
+    with pytest.raises(ParameterError, match="is a folder; give a file name, or"):
+        revision_target(b, out)  # a folder without its slash may be a slip
+
+
+def test_the_parents_hash_is_checked(paper_text, tmp_path):
+    import hashlib
+    import warnings
+
+    from tolalloc.errors import StudyError
+    from tolalloc.study.loader import check_parent
+    from tolalloc.study.revisions import diff
+    from tolalloc.study.types import StudyWarning
+
+    a = _study(paper_text, tmp_path / "a.toml", "paper", "A")
+    sha = hashlib.sha256(a.read_bytes()).hexdigest()
+    b = tolalloc.load_study(
+        _study(paper_text, tmp_path / "b.toml", "paper_revB", "B", "a.toml", sha)
+    )
+    hand = _study(paper_text, tmp_path / "h.toml", "paper_revH", "H", "a.toml")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # nothing to say: no warning
+        assert check_parent(tolalloc.load_study(a)) == ("none", None)
+        assert check_parent(tolalloc.load_study(hand)) == ("unrecorded", None)
+        assert check_parent(b) == ("same", None)
+        assert diff(tolalloc.load_study(a), b).attrs["parent_check"] is None
+    a.write_text(a.read_text().replace("delta12x = 10", "delta12x = 7"))
+    with pytest.warns(StudyWarning, match="edited after revision B was made") as w:
+        state, message = check_parent(b)
+    assert state == "changed" and message == str(w[0].message) and sha[:12] in message
+    with pytest.warns(StudyWarning, match="edited after"):
+        df = diff(tolalloc.load_study(a), b)
+    assert df.attrs["parent_check"] == message
+    assert df.set_index("name").loc["delta12x", "change"] == "looser"  # the edit shows
+    a.unlink()
+    with pytest.warns(StudyWarning, match="cannot be read"):
+        assert check_parent(b)[0] == "missing"
+    assert check_parent(b, warn=False)[0] == "missing"
+    bad = _study(paper_text, tmp_path / "x.toml", "paper_revX", "X", "a.toml", "12ab")
+    with pytest.raises(StudyError, match=r"\[revision\] parent_sha256: expected 64 hex"):
+        tolalloc.load_study(bad)
 
 
 def test_next_revision_names():

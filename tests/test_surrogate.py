@@ -112,14 +112,28 @@ def _independent_optimum(study, method, budget):
             return np.sqrt(np.sum((J[:, col] * T) ** 2, axis=1) + fixed)
 
     current = np.array([tols[n].half_width for n in free])
+    # 1 um / arcsec up to the study's general tolerances, +-100 um and +-300 arcsec
+    bounds = [(0.0, np.log(100.0 if n.startswith("delta") else 300.0)) for n in free]
     res = minimize(
         lambda u: np.sum(B * np.exp(-k * u)),
         np.log(current) - 1.0,
         method="SLSQP",
-        bounds=[(0.0, np.log(5.0 * c)) for c in current],  # 1 um / arcsec to 5 x current
+        bounds=bounds,
         constraints=[{"type": "ineq", "fun": lambda u: budget - stack(np.exp(u))}],
         options={"ftol": 1e-12, "maxiter": 500},
     )
+    if method == "wc" and not res.success:
+        # In log half-widths the linear WC constraint can stall SLSQP's line search; in
+        # half-widths it is linear and the cost convex, so solve there instead.
+        res = minimize(
+            lambda T: np.sum(B * T**-k),
+            current,
+            method="SLSQP",
+            bounds=[(1.0, np.exp(hi)) for _, hi in bounds],
+            constraints=[{"type": "ineq", "fun": lambda T: budget - stack(T)}],
+            options={"ftol": 1e-12, "maxiter": 500},
+        )
+        res.x = np.log(res.x)
     assert res.success, res.message
     return dict(zip(free, np.exp(res.x), strict=True)), res.fun
 
@@ -219,9 +233,9 @@ def test_bounds_keep_a_shifted_mean_inside_its_band(with_tolerances):
     body += "delta56x = 10\n"
     s = Stackup.of(with_tolerances(body, replace=ONE_POINT), "rss", 3.0)
     lower, upper = dict(zip(s.free, s.lower, strict=True)), dict(zip(s.free, s.upper, strict=True))
-    assert 4.0 < lower["delta12x"] < 4.0 + 1e-6 and upper["delta12x"] == 50.0  # 5 x 10
+    assert 4.0 < lower["delta12x"] < 4.0 + 1e-6 and upper["delta12x"] == 100.0  # general
     assert (lower["eps15y"], upper["eps15y"]) == (2.0, 30.0)
-    assert (lower["delta56x"], upper["delta56x"]) == (1.0, 50.0)  # one step; loosest_factor 5
+    assert (lower["delta56x"], upper["delta56x"]) == (1.0, 100.0)  # one step; general_linear
     assert s.within_bounds(s.current)
     assert s.within_bounds(s.lower) and s.within_bounds(s.upper)
     assert not s.within_bounds(s.upper * (1 + 1e-9)) and not s.within_bounds(s.lower * (1 - 1e-9))
@@ -250,8 +264,11 @@ def test_an_infeasible_budget_names_the_mean_shift(with_tolerances):
     body = "eps15y = { value = 10.0 }\ndelta12x = { band = 10, min = 5 }\n"
     body += "delta56x = { band = 10, lock = true }\n"
     s = Stackup.of(with_tolerances(body, replace=ONE_POINT), "wc", 3.0)
-    text = explain_infeasible(s, np.array([0.05, 0.05]))
-    assert text.startswith("no allocation within the bounds meets the budget (0.05 px in x")
+    text = explain_infeasible(s, np.array([0.05, 0.07]))
+    assert text.startswith(
+        "no allocation within the bounds meets the budget (0.05 px in x, 0.07 px in y); binding:"
+    )
+    assert text.count("\n  ") == 1  # the one row over its budget (y: nothing moves in y here)
     assert "mean shifts and fixed values" in text
     assert "delta12x (at its min, 5 um)" in text and "delta56x (locked, 10 um)" in text
     a = _row_x(s.study)
@@ -265,6 +282,8 @@ def test_an_infeasible_budget_names_the_mean_shift(with_tolerances):
     paper = Stackup.of(tolalloc.load_study(PAPER), "rss", 3.0)
     paper_text = explain_infeasible(paper, np.array([0.1, 0.1]))
     assert paper_text.count("\n  ") == 3  # the worst 3 rows
+    for line in paper_text.splitlines()[1:]:  # each names what it needs and its 4 largest users
+        assert line.count(" px") == 5, line
     assert "mean shifts" not in paper_text  # no shift, no fixed value: no such line
 
 
@@ -354,3 +373,89 @@ def test_a_solver_failure_is_a_numerical_error(with_tolerances, monkeypatch):
     with pytest.raises(NumericalError, match="'solver error'") as err:
         surrogate.solve((0.8, 0.8))
     assert isinstance(err.value.__cause__, cp.SolverError)
+
+
+@pytest.fixture
+def calibrated_constants(write_study):
+    """The calibrated paper study with its rail errors as locked constants (normal, +-3
+    sigma): every column is one source, so the surrogate's stacks are the calibrated
+    first-order stacks of :func:`~tolalloc.analysis.stacks.calibrated_stacks`."""
+    import re as _re
+
+    text = PAPER.with_name("line_scan_paper_calibrated.toml").read_text()
+    text = _re.sub(
+        r"^(delta23s\w|eps23s\w) = .*$", r"\1 = { band = 4, lock = true }", text, flags=_re.M
+    )
+    return tolalloc.load_study(write_study(text, "cal_constants.toml"))
+
+
+def test_the_calibrated_stacks_are_the_calibrated_first_order(calibrated_constants):
+    """WC: sum |R| t plus the target noise at 3 sigma; RSS: 3 sigma = t for normal bands.
+    The locked sources' terms are what they add to the stack with the free bands at 0."""
+    from tolalloc.analysis.stacks import calibrated_stacks
+
+    study = calibrated_constants
+    zero = {n: 1e-12 for n in study.sources if n in study.tolerances}
+    ref = calibrated_stacks(study, 3.0)
+    noise = calibrated_stacks(study.with_bands(zero), 3.0)
+    for method in ("wc", "rss"):
+        s = Stackup.of(study, method, 3.0)
+        assert len(s.locked) == 6 and s.locked_px.shape == (2 * len(study.field_mm), 6)
+        want = ref[f"{method}_px"].reshape(-1)
+        np.testing.assert_allclose(s.stack(s.current), want, rtol=1e-9)
+        free_zero = {n: 1e-12 for n in s.free}
+        locked_only = calibrated_stacks(study.with_bands(free_zero), 3.0)[f"{method}_px"]
+        np.testing.assert_allclose(
+            s.stack(np.zeros(len(s.free))), locked_only.reshape(-1), rtol=1e-9
+        )
+        floor = noise[f"{method}_px"].reshape(-1)
+        if method == "wc":
+            np.testing.assert_allclose(
+                s.locked_px.sum(axis=1), locked_only.reshape(-1) - floor, atol=1e-9
+            )
+        else:
+            np.testing.assert_allclose(
+                np.sum(s.locked_px**2, axis=1), locked_only.reshape(-1) ** 2 - floor**2, atol=1e-9
+            )
+        # One locked source at a time: its own term, the others held at ~0.
+        one = calibrated_stacks(study.with_bands(free_zero | {n: 1e-12 for n in s.locked[1:]}), 3.0)
+        alone = one[f"{method}_px"].reshape(-1)
+        got = alone - floor if method == "wc" else np.sqrt(np.maximum(alone**2 - floor**2, 0))
+        np.testing.assert_allclose(s.locked_px[:, 0], got, atol=1e-7)
+
+
+def test_a_free_rail_profile_is_refused_after_calibration(write_study):
+    text = PAPER.with_name("line_scan_paper_calibrated.toml").read_text()
+    text = text.replace(
+        'delta23sy = { band = 3, profile = "polynomial", degree = 3, lock = true }',
+        'delta23sy = { band = 3, profile = "polynomial", degree = 3 }',
+    )
+    study = tolalloc.load_study(write_study(text, "free_profile.toml"))
+    with pytest.raises(tolalloc.StudyError) as err:
+        Stackup.of(study, "rss", 3.0)
+    assert str(err.value).endswith(
+        "free_profile.toml: [tolerances] delta23sy: "
+        "a rail profile must be locked to allocate after calibration"
+    )
+
+
+def test_a_locked_uniform_term_after_calibration_is_its_sigma(write_study):
+    """RSS counts a locked band at coverage x sigma, WC at its half-width: for a uniform
+    band sigma = t / sqrt(3), so the RSS term is 3 / sqrt(3) = sqrt(3) times the WC term."""
+    import re as _re
+
+    text = PAPER.with_name("line_scan_paper_calibrated.toml").read_text()
+    text = _re.sub(
+        r"^(delta23s\w|eps23s\w) = .*$", r"\1 = { band = 4, lock = true }", text, flags=_re.M
+    )
+    text = text.replace(
+        "eps23sx = { band = 4, lock = true }",
+        'eps23sx = { band = 4, lock = true, distribution = "uniform" }',
+    )
+    study = tolalloc.load_study(write_study(text, "cal_uniform.toml"))
+    rss, wc = Stackup.of(study, "rss", 3.0), Stackup.of(study, "wc", 3.0)
+    k = rss.locked.index("eps23sx")
+    assert wc.locked_px[:, k].max() > 0
+    np.testing.assert_allclose(rss.locked_px[:, k], np.sqrt(3.0) * wc.locked_px[:, k], rtol=1e-9)
+    normal = rss.locked.index("delta23sx")  # normal, +-3 sigma: the same term either way
+    np.testing.assert_allclose(rss.locked_px[:, normal], wc.locked_px[:, normal], rtol=1e-9)

@@ -206,3 +206,93 @@ def test_the_final_verification_runs_on_a_fresh_seed(one_point):
 def test_a_trial_still_takes_its_four_fields():
     trial = Trial(np.array([1.0]), None, None, True)
     assert trial.passed and trial.decision == "" and trial.seed is None
+
+
+def _equal_weights(n, failures, weight):
+    """A RareEstimate of n machines, ``failures`` of them failing with weight ``weight``:
+    the weighted indicator's mean, its normal 95 % interval, and Kish's effective
+    sample size, which for equal weights is the number of failures."""
+    from tolalloc.analysis.rare import RareEstimate
+
+    p = failures * weight / n
+    se = np.sqrt((failures * weight**2 / n - p * p) / n)
+    half = stats.norm.ppf(0.975) * se
+    return RareEstimate(n, p, (p - half, p + half), float(failures))
+
+
+class _Looks:
+    """A stand-in for rare_failure_rate recording each look's size and seed."""
+
+    def __init__(self, failures, weight):
+        self.failures, self.weight, self.calls, self.backends = failures, weight, [], []
+
+    def __call__(self, study, samples, seed, backend=None):
+        self.calls.append((samples, seed))
+        self.backends.append(backend)
+        return _equal_weights(samples, self.failures[len(self.calls) - 1], self.weight)
+
+
+def test_every_importance_look_runs_on_its_own_seed_and_the_looks_are_pooled(
+    one_point, monkeypatch
+):
+    """Undecided looks (as many failures as allowed, at the target's rate): three looks of
+    16 384, 49 152 and 196 608 new machines on derived_seed(seed, 1), (2), (3); the pooled
+    estimate is the weighted mean over the 262 144 machines."""
+    import tolalloc.analysis.verification as v
+
+    study = one_point(3.0, CPK133)
+    weight = (1 - CPK133) * 16384 / 40  # 40 failures a look at exactly 1 - target
+    looks = _Looks([40, 120, 480], weight)
+    monkeypatch.setattr(v, "rare_failure_rate", looks)
+    backend, seen = LocalBackend(1), []
+    pooled, decision, (lo, hi) = importance(
+        study, 7, BLOCK_SIZE, progress=lambda *a: seen.append(a), backend=backend
+    )
+    assert decision == "undecided" and lo < CPK133 < hi
+    assert seen == [(16384, 262144), (65536, 262144), (262144, 262144)]  # machines: done, most
+    assert looks.backends == [backend] * 3
+    assert looks.calls == [(16384, derived_seed(7, 1)), (49152, derived_seed(7, 2))] + [
+        (196608, derived_seed(7, 3))
+    ]
+    assert len({seed for _, seed in looks.calls} | {7, derived_seed(7, 0)}) == 5
+    assert pooled.samples == 262144 and pooled.effective_samples == pytest.approx(640)
+    assert pooled.failure_rate == pytest.approx(640 * weight / 262144, rel=1e-12)
+    se = np.sqrt((640 * weight**2 / 262144 - pooled.failure_rate**2) / 262144)
+    z = stats.norm.isf(SEQUENTIAL["alpha"] / (2 * RARE["looks"]))
+    assert 1 - hi == pytest.approx(pooled.failure_rate - z * se, rel=1e-9)
+    assert 1 - lo == pytest.approx(pooled.failure_rate + z * se, rel=1e-9)
+    assert pooled.failure_ci[1] - pooled.failure_rate == pytest.approx(1.959964 * se, rel=1e-6)
+
+
+@pytest.mark.parametrize("weight, verdict, enough", [(1e-3, "pass", 10), (1.0, "fail", 11)])
+def test_no_look_decides_before_ten_effective_failing_samples(
+    one_point, monkeypatch, weight, verdict, enough
+):
+    """Nine failures would decide (far below the allowed rate with weight 1e-3, far above
+    it with weight 1), but nine effective samples are too few: the next look decides.
+    (Ten failures of weight 1 come back from the interval as 9.999999999 effective.)"""
+    import tolalloc.analysis.verification as v
+
+    study = one_point(3.0, CPK133)
+    for first, looks_run in ((9, 2), (enough, 1)):
+        looks = _Looks([first, 9, 9], weight)
+        monkeypatch.setattr(v, "rare_failure_rate", looks)
+        pooled, decision, interval = importance(study, 1, BLOCK_SIZE)
+        assert decision == verdict and len(looks.calls) == looks_run
+        assert pooled.effective_samples == pytest.approx(first + 9 * (looks_run - 1))
+    looks = _Looks([3, 3, 3], weight)  # nine in all: never decided
+    monkeypatch.setattr(v, "rare_failure_rate", looks)
+    assert importance(study, 1, BLOCK_SIZE)[1] == "undecided" and len(looks.calls) == 3
+
+
+def test_a_design_with_no_failing_sample_is_left_undecided(one_point, monkeypatch):
+    """No failure in any look: the interval is (0, 0), which would pass, but there is no
+    effective sample to read it from (every weight underflowed, or the design is that safe)."""
+    import tolalloc.analysis.verification as v
+
+    looks = _Looks([0, 0, 0], 1.0)
+    monkeypatch.setattr(v, "rare_failure_rate", looks)
+    pooled, decision, interval = importance(one_point(3.0, CPK133), 1, BLOCK_SIZE)
+    assert decision == "undecided" and len(looks.calls) == 3
+    assert pooled.effective_samples == 0.0 and pooled.failure_rate == 0.0
+    assert interval == (1.0, 1.0) and pooled.failure_ci == (0.0, 0.0)

@@ -8,6 +8,7 @@ The checks reject what would otherwise be silently reinterpreted: ``True`` as
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Iterable
 from numbers import Integral, Real
 
@@ -124,3 +125,55 @@ def study(value, parameter: str = "study"):
         hint = " (load it with tolalloc.load_study(path))" if isinstance(value, str) else ""
         raise ParameterError(parameter, f"expected a Study{hint}, got {type(value).__name__}")
     return value
+
+
+#: Units of a memory size: ``512M``, ``2G``, ``1.5GB``, ``2GiB`` (powers of 1024 all).
+_MEMORY_UNITS = {"": 1, "K": 2**10, "M": 2**20, "G": 2**30, "T": 2**40}
+#: The smallest memory limit taken: the interpreter and numpy alone are near this.
+MIN_MEMORY = 2**27
+
+
+def default_memory() -> int:
+    """A quarter of this machine's physical memory, bytes (2 GiB where it cannot be read)."""
+    try:
+        total = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+    except (AttributeError, ValueError, OSError):
+        total = 8 * 2**30
+    return max(MIN_MEMORY, int(total) // 4)
+
+
+def format_bytes(n: float) -> str:
+    """``n`` bytes as ``"1.5 GiB"``, ``"200 MiB"``."""
+    for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= size:
+            return f"{n / size:.3g} {unit}"
+    return f"{int(n)} B"
+
+
+def memory(parameter: str, value) -> int:
+    """A memory limit in bytes: None (:func:`default_memory`), a whole number of
+    bytes, or a string ``"512M"``, ``"2G"``, ``"1.5GiB"`` (K, M, G, T: powers of 1024);
+    at least :data:`MIN_MEMORY`."""
+    if value is None:
+        return default_memory()
+    if isinstance(value, str):
+        text = value.strip().upper().removesuffix("B").removesuffix("I")
+        unit = text[-1:] if text[-1:] in _MEMORY_UNITS else ""
+        try:
+            number = float(text[: len(text) - len(unit)])
+        except ValueError:
+            number = float("nan")
+        if not math.isfinite(number) or number <= 0:
+            raise ParameterError(
+                parameter, f"expected a size such as 512M, 2G or a number of bytes, got {value!r}"
+            )
+        value = int(number * _MEMORY_UNITS[unit])
+    elif not _is_int(value) or value < 1:
+        raise ParameterError(
+            parameter, f"expected bytes (a whole number) or a size such as '2G', got {value!r}"
+        )
+    if value < MIN_MEMORY:
+        raise ParameterError(
+            parameter, f"at least {format_bytes(MIN_MEMORY)}, got {format_bytes(value)}"
+        )
+    return int(value)

@@ -17,7 +17,18 @@
 - ``allocate_s``, ``allocate_cpk133_s``: warm wall times of the default allocation and of one
   at 99.9937 % yield (Cpk 1.33) at 2 px (target < 60), each with its status;
 - ``simulate_1e6_peak_mb``: peak memory of a 10^6-machine ``simulate`` (child process);
-- ``sobol_n4096_s``, ``review_s``: wall times of a Sobol run (N = 2^12) and of ``review``.
+- ``sobol_n4096_s``, ``review_s``: wall times of a Sobol run (N = 2^12) and of ``review``;
+- ``review_compute_s``: warm wall time of the review's analyses alone (``run_review`` in
+  this process: no imports, no HTML; target < 4);
+- ``calibrated_mc_evals_per_s``, ``raw_mc_evals_per_s``, ``ratio_calibrated_mc``: one Monte
+  Carlo block of the calibrated paper study (every machine at the target and at the judged
+  points, counted together) and of the raw one (the field), model evaluations per second,
+  timed alternately in the same run; the ratio's target is >= 0.8;
+- ``sensitivity_1e6_points_peak_mb``, ``simulate_2048_1e6_points_peak_mb``,
+  ``evaluate_json_1e5_peak_mb`` (and their ``_s``): peak memory of ``sensitivity`` and of
+  ``simulate --samples 2048`` on a 10^6-point field, and of ``evaluate --json`` of 10^5
+  machines on the paper field to /dev/null, each a child process with ``--max-memory 1G``
+  (target < 1024 MB each; skipped by ``--quick``: minutes each).
 
 Exact and linear are timed alternately and the best of each is kept, so a
 drift of this machine's speed shifts both. ``--quick`` skips the three long
@@ -230,6 +241,123 @@ def allocation_times(study: Study) -> dict:
     return out
 
 
+def calibrated_rates(quick: bool) -> dict:
+    """The calibrated Monte Carlo's rate against the raw one's, model evaluations per second.
+
+    Monte Carlo blocks (:func:`~tolalloc.analysis.montecarlo.simulate_block`, this
+    process) of the calibrated paper study and of the raw paper study, the same
+    machines, timed alternately and the best of each kept. Each rate counts the
+    points its block runs through the model: the calibrated one its target, field
+    and measured lengths' ends (:func:`~tolalloc.analysis.calibration.correction_for`),
+    the raw one its field. The raw timing runs as many blocks as make about the
+    same work, so that both take about as long: a best of short runs would
+    favour the shorter one on a loaded machine.
+    """
+    from tolalloc.analysis.calibration import correction_for
+    from tolalloc.analysis.montecarlo import BLOCK_SIZE, simulate_block
+    from tolalloc.analysis.sampling import space_for
+
+    calibrated = load_study(studies.path("line_scan_paper_calibrated"))
+    raw = load_study(PAPER)
+    fit = correction_for(calibrated)
+    points = {
+        "calibrated": len(fit.target.points) + len(fit.judged.points),
+        "raw": len(raw.field_mm),
+    }
+    runs = {"calibrated": calibrated, "raw": raw}
+    spaces = {k: space_for(s) for k, s in runs.items()}
+    for k, s in runs.items():  # compile or load the kernels, build the correction
+        simulate_block(s, spaces[k], 0, 0, 64)
+    blocks = {"calibrated": 1, "raw": max(1, round(points["calibrated"] / points["raw"]))}
+    times = {k: [] for k in runs}
+    for _ in range(3 if quick else 7):
+        for k, s in runs.items():
+            t = time.perf_counter()
+            for b in range(blocks[k]):
+                simulate_block(s, spaces[k], 0, b, BLOCK_SIZE)
+            times[k].append(time.perf_counter() - t)
+    rate = {k: blocks[k] * BLOCK_SIZE * points[k] / min(times[k]) for k in runs}
+    return {
+        "calibrated_mc_evals_per_s": rate["calibrated"],
+        "raw_mc_evals_per_s": rate["raw"],
+        "ratio_calibrated_mc": rate["calibrated"] / rate["raw"],
+    }
+
+
+def _peak_child(args, cwd=None) -> tuple[float, float]:
+    """Wall time (s) and peak RSS (MB) of one tolalloc command in a child process, its
+    output to /dev/null; the child's own rusage (``os.wait4``), not the largest child's."""
+    t = time.perf_counter()
+    with open(os.devnull, "w") as null:
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "tolalloc", *args], stdout=null, stderr=subprocess.PIPE,
+            cwd=cwd,
+        )  # fmt: skip
+        _, status, usage = os.wait4(proc.pid, 0)
+        proc.returncode = os.waitstatus_to_exitcode(status)
+        stderr = proc.stderr.read().decode()
+        proc.stderr.close()
+    if proc.returncode != 0:
+        raise RuntimeError(stderr)
+    return time.perf_counter() - t, usage.ru_maxrss / 1024.0
+
+
+#: The memory limit the large-input runs are given (``--max-memory``); each must stay below.
+LARGE_LIMIT = "1G"
+
+
+def large_inputs_peaks(study_path: Path = PAPER) -> dict:
+    """Peak memory (MB) and wall time (s) of three large inputs, each in a child process
+    with ``--max-memory 1G``: ``sensitivity`` and ``simulate --samples 2048`` on the
+    study's machine with a 1000 x 1000 field (10^6 points), and ``evaluate --json`` of
+    10^5 machines (normal errors of 3 um / arcsec on twelve sources) on its own field,
+    written to /dev/null."""
+    import re
+
+    text = Path(study_path).read_text()
+    text, count = re.subn(r"(?m)^nx = \d+$", "nx = 1000", text, count=1)
+    text, count2 = re.subn(r"(?m)^ny = \d+$", "ny = 1000", text, count=1)
+    if count != 1 or count2 != 1:
+        raise RuntimeError(f"{study_path}: no [field] nx, ny to enlarge")
+    study = load_study(study_path)
+    out = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        big = Path(tmp) / "field_1e6.toml"
+        big.write_text(text)
+        limit = ["--max-memory", LARGE_LIMIT]
+        runs = {
+            "sensitivity_1e6_points": ["sensitivity", str(big), "--json", *limit],
+            "simulate_2048_1e6_points": [
+                "simulate", str(big), "--samples", "2048", "--json", *limit
+            ],
+        }  # fmt: skip
+        rng = np.random.default_rng(0)
+        names = [s for s in study.sources if not s.startswith("delta23s")][:12]
+        errors = Path(tmp) / "errors.csv"
+        with errors.open("w") as f:
+            f.write(",".join(names) + "\n")
+            for _ in range(10):
+                np.savetxt(f, rng.normal(0.0, 3.0, (10_000, len(names))), "%.6g", ",")
+        runs["evaluate_json_1e5"] = [
+            "evaluate", str(study_path), "--errors", str(errors), "--json", *limit
+        ]  # fmt: skip
+        for key, args in runs.items():
+            out[f"{key}_s"], out[f"{key}_peak_mb"] = _peak_child(args, cwd=tmp)
+    return out
+
+
+def review_compute_seconds(study: Study) -> float:
+    """Wall time of the review's analyses (``run_review``), warm: no imports, no HTML.
+
+    Run after the other timings in this process, so that every kernel is loaded.
+    """
+    from tolalloc.report.review import run_review
+
+    t = time.perf_counter()
+    run_review(study)
+    return time.perf_counter() - t
+
+
 def run(quick: bool = False, study_path: Path = PAPER) -> dict:
     from tolalloc.analysis.ranking import sobol
 
@@ -238,6 +366,7 @@ def run(quick: bool = False, study_path: Path = PAPER) -> dict:
     out |= model_rates(study, quick)
     out |= profile_rates(study)
     out |= profile_vs_exact(study, quick)
+    out |= calibrated_rates(quick)
     out["ratio_exact_loop"] = out["exact_per_s"] / out["loop_per_s"]
     out["ratio_exact_linear"] = out["exact_per_s"] / out["linear_per_s"]
     out |= {
@@ -246,19 +375,24 @@ def run(quick: bool = False, study_path: Path = PAPER) -> dict:
         "sobol_n4096_s": None,
         "sobol_n4096_model_s": None,
         "review_s": None,
+        "review_compute_s": None,
         "compile_s": None,
         "allocate_s": None,
         "allocate_cpk133_s": None,
     }
+    large = ("sensitivity_1e6_points", "simulate_2048_1e6_points", "evaluate_json_1e5")
+    out |= {f"{k}_{u}": None for k in large for u in ("peak_mb", "s")}
     if quick:
         out["skipped"] = [
             "simulate_1e6_peak_mb",
             "sobol_n4096_s",
             "review_s",
+            "review_compute_s",
             "compile_s",
             "allocate_s",
             "allocate_cpk133_s",
         ]
+        out["skipped"] += [f"{k}_peak_mb" for k in large]  # minutes each
         return out
     out["compile_s"] = compile_seconds(study_path)
     out |= allocation_times(study)
@@ -270,6 +404,8 @@ def run(quick: bool = False, study_path: Path = PAPER) -> dict:
     out["sobol_n4096_model_s"] = result.timing["model_s"]
     with tempfile.TemporaryDirectory() as tmp:
         out["review_s"] = _child(["review", str(study_path), "-o", str(Path(tmp) / "r.html")])[0]
+    out["review_compute_s"] = review_compute_seconds(study)
+    out |= large_inputs_peaks(study_path)
     return out
 
 
@@ -281,7 +417,12 @@ TARGETS = {
     "compile_s": ("<", 8.0),
     "allocate_cpk133_s": ("<", 60),
     "review_s": ("<", 8.0),
+    "review_compute_s": ("<", 4.0),
     "simulate_1e6_s": ("<", 10.0),
+    "ratio_calibrated_mc": (">=", 0.8),
+    "sensitivity_1e6_points_peak_mb": ("<", 1024),
+    "simulate_2048_1e6_points_peak_mb": ("<", 1024),
+    "evaluate_json_1e5_peak_mb": ("<", 1024),
 }
 
 

@@ -19,8 +19,11 @@ from typing import Annotated
 
 import numpy as np
 import typer
+from rich import box
 from rich.console import Console
 from rich.markup import escape
+from rich.measure import Measurement
+from rich.segment import Segments
 from rich.table import Table
 
 from tolalloc.errors import ParameterError, TolallocError, exit_code
@@ -33,8 +36,71 @@ app = typer.Typer(
     pretty_exceptions_show_locals=False,
     add_completion=False,
 )
-out = Console()
-err = Console(stderr=True)
+
+
+class WholeConsole(Console):
+    """A console that never cuts a table's cells and never wraps redirected output.
+
+    rich fits a table that is wider than the console by shrinking its columns and
+    ending cut cells with "…": a source name or a number cut so reads as another
+    one. Here each column is kept as wide as its widest cell (a header may wrap
+    between words); a table that does not fit so drops its frame, and one that
+    still does not fit is printed at its own width: the terminal folds its lines,
+    every cell stays whole. Output that is not a terminal (a file, a pipe) is
+    never wrapped: a table there takes its natural width, and text lines run on.
+    """
+
+    def print(self, *objects, **kwargs):
+        if not self.is_terminal:
+            kwargs.setdefault("soft_wrap", True)
+        if len(objects) == 1 and isinstance(objects[0], Table):
+            return self._print_table(objects[0], **kwargs)
+        return super().print(*objects, **kwargs)
+
+    def _print_table(self, table: Table, **kwargs):
+        wide = self.options.update_width(10**6)
+        natural = Measurement.get(self, wide, table).maximum
+        if natural <= self.width:
+            return super().print(table, **kwargs)
+        width = self._fit(table, wide) if self.is_terminal else natural
+        lines = list(self.render(table, self.options.update_width(width)))
+        kwargs.update(crop=False, soft_wrap=True, end="")
+        return super().print(Segments(lines), **kwargs)
+
+    def _fit(self, table: Table, wide) -> int:
+        """Fix each column's width to fit the terminal if it can; the table's width.
+
+        rich's own fitting shrinks columns below their widest cell, so it is not
+        used: each column gets its widest cell (its header may wrap between
+        words), then what the terminal has left goes to the headers that wrap,
+        the nearest to fitting first.
+        """
+
+        def content(cell):
+            cell = self.render_str(cell) if isinstance(cell, str) else cell
+            return Measurement.get(self, wide, cell)
+
+        ranges = []
+        for column in table.columns:
+            whole = max((content(c).maximum for c in column.cells), default=0)
+            header = content(column.header)
+            ranges.append((max(whole, header.minimum), max(whole, header.maximum)))
+            column.width = ranges[-1][0]
+        total = Measurement.get(self, wide, table).maximum
+        if total > self.width:  # no frame, one space between columns: n + 1 columns fewer
+            table.box, table.show_edge = box.SIMPLE_HEAD, False
+            table.pad_edge, table.collapse_padding = False, True
+            total = Measurement.get(self, wide, table).maximum
+        spare = self.width - total
+        for i in sorted(range(len(ranges)), key=lambda i: ranges[i][1] - ranges[i][0]):
+            give = max(0, min(spare, ranges[i][1] - ranges[i][0]))
+            table.columns[i].width += give
+            spare -= give
+        return max(self.width, total)
+
+
+out = WholeConsole()
+err = WholeConsole(stderr=True)
 
 StudyArg = Annotated[Path, typer.Argument(help="Study file (TOML).", show_default=False)]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON for scripting.")]
@@ -44,6 +110,17 @@ CalibrationOpt = Annotated[
         "--calibration",
         help="Calibration model instead of the study's: none, offset, rigid, similarity, "
         "affine or polynomial:DEGREE.",
+        show_default=False,
+    ),
+]
+
+MaxMemoryOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--max-memory",
+        help="Memory limit, e.g. 2G or 512M: large fields are computed a run of points at a "
+        "time to stay within it; what cannot be is refused. Default: a quarter of this "
+        "machine's memory.",
         show_default=False,
     ),
 ]
@@ -60,6 +137,8 @@ API_TO_OPTION = {
 }
 #: Exit code of an error that is not the user's: a bug, reported in one line.
 INTERNAL_ERROR = 1
+#: The shell's code for a process whose reader closed the pipe (128 + SIGPIPE).
+BROKEN_PIPE = 141
 
 
 def options(command) -> dict[str, str]:
@@ -107,6 +186,11 @@ def user_errors(fn):
             raise typer.Exit(exit_code(exc)) from None
         except (typer.Exit, typer.Abort, KeyboardInterrupt):
             raise
+        except BrokenPipeError:
+            # The reader (`| head`) has gone: not an error of ours. Point stdout at
+            # /dev/null so that Python's flush at exit does not raise again.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            raise typer.Exit(BROKEN_PIPE) from None
         except Exception as exc:
             if os.environ.get("TOLALLOC_TRACEBACK"):
                 raise
@@ -176,20 +260,32 @@ def emit_json(obj) -> None:
 
 @app.command()
 @user_errors
-def sensitivity(study: StudyArg, as_json: JsonOpt = False, calibration: CalibrationOpt = None):
+def sensitivity(
+    study: StudyArg,
+    as_json: JsonOpt = False,
+    calibration: CalibrationOpt = None,
+    max_memory: MaxMemoryOpt = None,
+):
     """First-order sensitivity of each source, its largest value over the field and
     its share of its group (linear or angular) per image direction (paper Fig. 5)."""
+    from tolalloc import arguments
     from tolalloc.analysis.sensitivity import (
         calibration_table,
         removed_by_source,
         sensitivity_table,
     )
 
+    limit = arguments.memory("max_memory", max_memory)  # checked before the study is read
+    memory = {} if max_memory is None else {"max_memory": limit}  # else the API's default
     s = load(study, calibration)
-    df = sensitivity_table(s)
     calibrated = s.calibration.model != "none"
+    if calibrated:  # a field too large for the calibrated table: refused before the raw one
+        from tolalloc.analysis.stacks import calibrated_runs
+
+        calibrated_runs(s, limit)
+    df = sensitivity_table(s, **memory)
     if calibrated:  # a raw study prints exactly today's records
-        terms = calibration_table(s)
+        terms = calibration_table(s, **memory)
         per_source = removed_by_source(terms)
     removed_keys = ["raw_max_px", "calibrated_max_px", "removed_pct"]
     if as_json:
@@ -245,17 +341,28 @@ def evaluate(
         typer.Option("--points", help="CSV with x_mm, y_mm (default: the study's field)."),
     ] = None,
     as_json: JsonOpt = False,
+    calibration: CalibrationOpt = None,
+    max_memory: MaxMemoryOpt = None,
 ):
-    """Exact image error of given machines (error vectors in drawing units)."""
+    """Exact image error of given machines (error vectors in drawing units, the study's
+    rail tables applied). A calibrated study adds rows at its target (set = target) and
+    the error left after calibration (res_*): the fit's residual at the target, the
+    calibrated error at the points (set = field)."""
+    from tolalloc import arguments
     from tolalloc.analysis.evaluation import evaluate_blocks, iter_errors, read_points, write_blocks
+    from tolalloc.analysis.streaming import evaluate_block
 
-    s = load_study(study)
+    limit = arguments.memory("max_memory", max_memory)
+    s = load(study, calibration)
     pts = read_points(points, s) if points is not None else None
+    m = len(s.field_mm if pts is None else pts)
+    block = evaluate_block(m, limit, as_json)  # machines a block; one too many is refused
     # One checking pass first, so that a bad cell deep in the file writes nothing;
     # then block by block: memory stays bounded however many machines.
     for _ in iter_errors(s, errors):
         pass
-    write_blocks(evaluate_blocks(s, iter_errors(s, errors), pts), sys.stdout, as_json=as_json)
+    blocks = evaluate_blocks(s, iter_errors(s, errors), pts, block)
+    write_blocks(blocks, sys.stdout, as_json=as_json)
 
 
 def parse_samples(text: str):
@@ -311,15 +418,20 @@ def simulate(
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
     calibration: CalibrationOpt = None,
+    max_memory: MaxMemoryOpt = None,
 ):
     """Monte Carlo: draw machines within their bands, report yield against the budget."""
+    from tolalloc import arguments
+    from tolalloc.analysis.montecarlo import points_per_block
     from tolalloc.analysis.montecarlo import simulate as run
     from tolalloc.progress import Bar
 
     n = parse_samples(samples)
+    limit = arguments.memory("max_memory", max_memory)
     s = load(study, calibration)
+    points_per_block(s, limit, os.cpu_count() or 1)  # refused before a cluster starts
     with _Backend(backend, scheduler) as where, Bar("simulating") as bar:
-        result = run(s, n, seed, progress=bar, backend=where)
+        result = run(s, n, seed, progress=bar, backend=where, max_memory=limit)
     if as_json:
         emit_json(result.to_dict())
         return
@@ -398,15 +510,22 @@ def sobol(
     scheduler: SchedulerOpt = None,
     as_json: JsonOpt = False,
     calibration: CalibrationOpt = None,
+    max_memory: MaxMemoryOpt = None,
 ):
     """Sobol indices (SALib): which error sources drive the image error over their bands."""
-    from tolalloc.analysis.ranking import check_power_of_two
+    from tolalloc import arguments
+    from tolalloc.analysis.ranking import check_power_of_two, check_sobol
     from tolalloc.analysis.ranking import sobol as run
 
     check_power_of_two(samples, "samples")  # before reading the study
+    limit = arguments.memory("max_memory", max_memory)
     s = load(study, calibration)
+    check_sobol(s, samples, groups, second_order, parse_point(point), limit)  # before a cluster
     with _Backend(backend, scheduler) as where:
-        result = run(s, samples, seed, groups, second_order, parse_point(point), backend=where)
+        result = run(
+            s, samples, seed, groups, second_order, parse_point(point), backend=where,
+            max_memory=limit,
+        )  # fmt: skip
     if as_json:
         emit_json(result.to_dict())
         return
@@ -520,7 +639,12 @@ def allocate(
     ] = None,
     method: Annotated[str | None, typer.Option("--method", help="rss or wc.")] = None,
     out_file: Annotated[
-        Path | None, typer.Option("--out", help="Write the next revision here.")
+        str | None,
+        typer.Option(
+            "--out",
+            help="Write the next revision to this file, or into this folder when it ends "
+            "in / (as <name>_rev<R>.toml); R is the next revision no sibling uses.",
+        ),
     ] = None,
     sweep: Annotated[
         str | None,
@@ -537,11 +661,15 @@ def allocate(
 ):
     """Cheapest tolerances that meet the pixel budget, verified by Monte Carlo."""
     from tolalloc.analysis import allocation as al
-    from tolalloc.files import check_output_path
+    from tolalloc.analysis.stacks import check_surrogate_size
 
-    if out_file is not None:  # before the long run; allocate checks its own arguments
-        check_output_path(out_file, overwrite=False, parameter="out_file")
     s = load(study, calibration)
+    check_surrogate_size(s)  # a field too large for the surrogate, before any work
+    if out_file is not None and sweep is None:
+        # Before the long run: the revision's name and file, and that nothing is overwritten.
+        from tolalloc.study.revisions import revision_target
+
+        revision_target(s, out_file)
     if sweep is not None:
         df = al.sweep(s, *parse_sweep(sweep), method=method)
         if as_json:
@@ -559,14 +687,15 @@ def allocate(
         result = al.allocate(
             s, budget_x, budget_y, yield_target, method, samples, seed, bar, backend=where
         )
-    if out_file is not None:
+    written = None
+    if out_file is not None:  # chosen again: a sibling written meanwhile keeps its name
         from tolalloc.study.revisions import write_revision
 
-        write_revision(result, out_file)
+        written = write_revision(result, out_file)
     if as_json:
-        emit_json(result.to_dict())
+        emit_json(result.to_dict() | ({"out": str(written)} if written is not None else {}))
     else:
-        _print_allocation(result, out_file)
+        _print_allocation(result, written)
 
 
 def _print_sweep(df):
@@ -609,10 +738,27 @@ def _print_allocation(result, out_file):
         f"{result.surrogate_scale:.3g} x ({result.budget_px[0]:g}, {result.budget_px[1]:g}) px",
         highlight=False,
     )
+    rise = result.cost_rounded / result.cost_continuous - 1.0
+    out.print(
+        f"cost of the surrogate optimum {result.cost_continuous:.4g} continuous, "
+        f"{result.cost_rounded:.4g} rounded to the drawing steps ({100 * rise:+.1f} %)",
+        highlight=False,
+    )
+    if result.capped:
+        out.print(
+            "no sensitivity anywhere in the field, so allocated at the loosest band allowed "
+            "(its cap): "
+            + ", ".join(
+                f"{n} {result.tolerances[n]:g} {result.parent.drawing_units(n)}"
+                + ("" if result.tolerances[n] == cap else f" (cap {cap:g})")
+                for n, cap in ((n, result.bounds[n][1]) for n in result.capped)
+            ),
+            highlight=False,
+        )
     if result.kept_current:
         out.print(
-            "The current bands already meet the budget and cost less than a re-allocation: "
-            "they are kept."
+            "The current bands meet the budget, lie on the drawing steps within their bounds, "
+            "and a re-allocation would cost no less: they are kept unchanged."
         )
     if out_file is not None:
         out.print(f"wrote {out_file}")
@@ -625,28 +771,41 @@ def diff(
     new: Annotated[Path, typer.Argument(help="Later revision (TOML).", show_default=False)],
     as_json: JsonOpt = False,
 ):
-    """What changed between two revisions of a study, source by source."""
+    """What changed between two revisions of a study, source by source: bands, centres,
+    distributions, locks, bounds and cost models; sources added or removed."""
     from tolalloc.study.revisions import diff as run
 
-    df = run(load_study(old), load_study(new))
+    df = run(load_study(old), load_study(new))  # warns when NEW's parent OLD has changed
     if as_json:
         from tolalloc.jsonable import clean, records
 
-        emit_json({k: clean(v) for k, v in df.attrs.items()} | {"sources": records(df)})
+        attrs = {k: v if k == "counts" else clean(v) for k, v in df.attrs.items()}
+        emit_json(attrs | {"sources": records(df)})
         return
     t = Table(
         title=f"{old} (rev {df.attrs['old_revision']}) -> {new} (rev {df.attrs['new_revision']})"
     )
-    for col in ("source", "unit", "old +-", "new +-", "change", "cost change"):
-        t.add_column(col, justify="left" if col in ("source", "unit", "change") else "right")
+    for col in ("source", "unit", "old +-", "new +-", "change", "also changed", "cost change"):
+        left = col in ("source", "unit", "change", "also changed")
+        t.add_column(col, justify="left" if left else "right")
+    fmt = lambda v: "-" if v is None else f"{v:g}"  # noqa: E731
     for r in df[df.change != "same"].itertuples():
-        fmt = lambda v: "-" if v is None or v != v else f"{v:g}"  # noqa: E731
-        t.add_row(r.name, r.unit, fmt(r.old_band), fmt(r.new_band), r.change, fmt(r.cost_change))
+        t.add_row(
+            r.name,
+            r.unit,
+            fmt(r.old_band),
+            fmt(r.new_band),
+            r.change,
+            r.details or "",
+            f"{r.cost_change:+.4g}",
+        )
     out.print(t)
-    same = int((df.change == "same").sum())
-    out.print(
-        f"{same} sources unchanged; cost {df.attrs['old_cost']:.4g} -> {df.attrs['new_cost']:.4g}"
-    )
+    counts = df.attrs["counts"]
+    order = ("added", "removed", "tighter", "looser", "changed")
+    said = [f"{counts[k]} {k}" for k in order if counts.get(k)]
+    said.append(f"{counts.get('same', 0)} unchanged")
+    a, b = df.attrs["old_cost"], df.attrs["new_cost"]
+    out.print(f"{', '.join(said)}; cost {a:.4g} -> {b:.4g} ({b - a:+.4g})", highlight=False)
 
 
 @app.command()

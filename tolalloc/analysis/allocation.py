@@ -4,8 +4,10 @@ pixel budget at every field point, verified by Monte Carlo on the exact model.
 The steps, each in its own module: the surrogate problem
 (:mod:`~tolalloc.analysis.surrogate`), a bisection on the surrogate's budget
 until the Monte Carlo yield clears the target (:mod:`~tolalloc.analysis.verification`),
-rounding to the drawing steps (:mod:`~tolalloc.analysis.rounding`), and the
-cost curve (:mod:`~tolalloc.analysis.cost_curve`). This module runs them in order.
+rounding to the drawing steps at least cost (:mod:`~tolalloc.analysis.rounding`),
+and the cost curve (:mod:`~tolalloc.analysis.cost_curve`). This module runs them in
+order, and keeps the current bands where a re-allocation would change nothing worth
+having, so that going round the drawing loop settles.
 """
 
 from __future__ import annotations
@@ -13,12 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
+import numpy as np
 import pandas as pd
 
 from tolalloc import arguments
 from tolalloc.analysis.cost_curve import sweep
 from tolalloc.analysis.montecarlo import Progress
-from tolalloc.analysis.rounding import round_down
+from tolalloc.analysis.rounding import Grid, repair, round_down
+from tolalloc.analysis.stacks import check_surrogate_size
 from tolalloc.analysis.surrogate import METHODS, Stackup, Surrogate, explain_infeasible
 from tolalloc.analysis.verification import Attempt, Trial, Verifier
 from tolalloc.errors import InfeasibleBudget, StudyError
@@ -40,6 +44,11 @@ __all__ = [
 ]
 
 BISECTION = {"max_halvings": 8, "rtol": 0.02, "max_steps": 8}
+#: The rounded bands may exceed the surrogate budget by this fraction of it (the
+#: solver's optimum itself sits on it only to its tolerance).
+SURROGATE_RTOL = 1e-7
+#: A proposal must be cheaper than the current bands by more than this fraction to replace them.
+COST_RTOL = 1e-9
 
 
 @dataclass
@@ -58,15 +67,28 @@ class AllocationResult:
     yield_target : float
         The fraction of machines that must meet it.
     kept_current : bool
-        The current bands lie within their ``min``/``max`` bounds, verify and
-        cost less than the proposal, so they are the answer.
+        The current bands lie within their ``min``/``max`` bounds, on the drawing
+        steps, and verify, and the rounded proposal is not cheaper: they are the answer
+        (``tolerances`` equals the current bands).
     tolerances : dict
         Source to proposed half-width (drawing units), locked sources included.
     continuous : dict
-        The surrogate optimum before rounding.
+        The surrogate optimum before rounding (free sources).
+    rounded : dict
+        The surrogate optimum rounded to the drawing steps, locked sources included
+        (``tolerances`` unless the current bands were kept).
     cost, cost_before : float
         Cost of the proposed and of the current bands, locked ones included
         (:meth:`Study.cost`, as the sweep's curve).
+    cost_continuous, cost_rounded : float
+        Cost of the surrogate optimum before rounding (the sweep's value at the
+        surrogate budget) and after it (``rounded``).
+    capped : tuple of str
+        Free sources the stack does not see (zero sensitivity everywhere, after
+        calibration where calibrated): set to their cap, the loosest band their
+        bounds allow.
+    bounds : dict
+        Free source to its ``(lower, upper)`` bounds, drawing units.
     surrogate_scale : float
         The surrogate budget over the requested one.
     attempts : list of Attempt
@@ -93,6 +115,11 @@ class AllocationResult:
     cost_before: float
     surrogate_scale: float
     kept_current: bool = False
+    rounded: dict = field(default_factory=dict)
+    cost_continuous: float = float("nan")
+    cost_rounded: float = float("nan")
+    capped: tuple = ()
+    bounds: dict = field(default_factory=dict)
     attempts: list = field(default_factory=list)
     verification: object = None
     study: object = None
@@ -100,12 +127,6 @@ class AllocationResult:
     samples: int = 0
     seed: int = 0
     solve_s: float = 0.0
-
-    @property
-    def cost_continuous(self) -> float:
-        """Cost of the surrogate optimum before rounding (the sweep's value at the surrogate
-        budget)."""
-        return self.parent.cost(self.continuous)
 
     @property
     def verified_yield(self):
@@ -131,6 +152,8 @@ class AllocationResult:
                     if t < old - 1e-12
                     else ("looser" if t > old + 1e-12 else "same"),
                     "locked": self.parent.tolerances[name].locked,
+                    "capped": name in self.capped,
+                    "continuous_band": self.continuous.get(name, old),
                     "cost_current": float(cost.value(old)),
                     "cost_proposed": float(cost.value(t)),
                 }
@@ -143,7 +166,13 @@ class AllocationResult:
             "method": self.method,
             "cost": self.cost,
             "cost_before": self.cost_before,
+            "cost_continuous": self.cost_continuous,
+            "cost_rounded": self.cost_rounded,
             "tolerances": dict(self.tolerances),
+            "continuous": dict(self.continuous),
+            "rounded": dict(self.rounded),
+            "capped": list(self.capped),
+            "bounds": {n: list(b) for n, b in self.bounds.items()},
             "units": {n: self.parent.drawing_units(n) for n in self.tolerances},
             "verified_yield": self.verified_yield,
             "yield_ci": list(self.yield_ci),
@@ -176,10 +205,13 @@ def allocate(
     """Cheapest bands meeting the budget, verified by Monte Carlo.
 
     The surrogate's budget is bisected until its optimum's Monte Carlo yield
-    clears the target; the bands are rounded down to the drawing step (never
-    below a source's ``min``, never above its ``max``) and verified again. The
-    current bands are kept when they lie within their bounds, verify and cost
-    less than the proposal.
+    clears the target; the bands are rounded to the drawing step within their
+    bounds at least cost while the surrogate still holds
+    (:func:`~tolalloc.analysis.rounding.repair`; a source the stack does not see
+    goes to its cap) and verified again. The current bands are the answer, unchanged,
+    when they lie within their bounds and on the drawing step, verify, and the
+    rounded proposal is not cheaper: allocating an allocation's result again at the
+    same budget and yield changes nothing.
 
     Parameters
     ----------
@@ -210,7 +242,8 @@ def allocate(
     ParameterError
         An argument out of range, naming it.
     StudyError
-        Every band is locked, or a source's bounds are empty.
+        Every band is locked, a source's bounds are empty, or the field is too large
+        for the surrogate (:func:`~tolalloc.analysis.stacks.check_surrogate_size`).
     InfeasibleBudget
         No bands within the bounds meet the budget at the target yield.
     """
@@ -219,6 +252,7 @@ def allocate(
     )
     seed = arguments.seed("seed", seed)
     progress = arguments.callback("progress", progress)
+    check_surrogate_size(study)  # before any work: a cone per point and direction
     settings = study.allocation
     base = replace(study, budget=Budget(budget[0], budget[1], target))
     stack = Stackup.of(base, method, settings.coverage)
@@ -228,17 +262,17 @@ def allocate(
         )
     verifier = Verifier(base, Surrogate(stack), samples, seed, progress, backend)
     scale, best = _bisect(verifier.at_scale, budget, target)
-    kinds = [k for n, k in zip(study.sources, study.kinds, strict=True) if n in stack.free]
-    final = verifier.given(round_down(best.bands, kinds, settings, stack.lower), scale)
-    kept = False
-    if stack.within_bounds(stack.current) and study.cost() < study.cost(
-        verifier.bands(final.bands)
-    ):
-        # Going round the loop must never make the drawing dearer: the current
-        # bands stand if they lie within their bounds, verify and cost less.
+    capped = stack.insensitive()
+    continuous = np.where(capped, stack.upper, best.bands)
+    grids = _grids(study, stack)
+    rounded = repair(continuous, grids, _costs(study, stack), _excess(stack, scale, budget), capped)
+    final, kept = None, False
+    if _settled(study, stack, grids, verifier.bands(rounded)):
         now = verifier.given(stack.current, 1.0, current=True)
         if now.passed:
             final, kept = now, True
+    if final is None:
+        final = verifier.given(rounded, scale)
     bands = verifier.bands(final.bands)
     return AllocationResult(
         status="verified" if final.passed else "unverified",
@@ -246,11 +280,19 @@ def allocate(
         budget_px=budget,
         yield_target=target,
         tolerances={n: bands[n] for n in stack.free + stack.locked},
-        continuous=verifier.bands(best.bands),
+        continuous=dict(zip(stack.free, (float(t) for t in continuous), strict=True)),
         cost=study.cost(bands),
         cost_before=study.cost(),
         surrogate_scale=scale,
         kept_current=kept,
+        rounded=verifier.bands(rounded),
+        cost_continuous=study.cost(verifier.bands(continuous)),
+        cost_rounded=study.cost(verifier.bands(rounded)),
+        capped=tuple(n for n, c in zip(stack.free, capped, strict=True) if c),
+        bounds={
+            n: (float(lo), float(hi))
+            for n, lo, hi in zip(stack.free, stack.lower, stack.upper, strict=True)
+        },
         attempts=verifier.attempts,
         verification=final.simulation,
         study=final.study,
@@ -259,6 +301,48 @@ def allocate(
         seed=seed,
         solve_s=verifier.solve_s,
     )
+
+
+def _grids(study, stack) -> list[Grid]:
+    """The drawn values each free band may take: its step (or series) within its bounds."""
+    kind = dict(zip(study.sources, study.kinds, strict=True))
+    return [
+        Grid(kind[n], study.allocation, lo, hi)
+        for n, lo, hi in zip(stack.free, stack.lower, stack.upper, strict=True)
+    ]
+
+
+def _costs(study, stack) -> list:
+    """Each free band's cost as a function of its half-width."""
+
+    def priced(model):
+        return lambda t: float(model.value(t))
+
+    return [priced(study.cost_of(n)) for n in stack.free]
+
+
+def _excess(stack, scale, budget):
+    """How far free half-widths exceed the surrogate budget, px summed over rows (0: it holds)."""
+    allowed = scale * np.asarray(budget, dtype=float)[stack.direction]
+
+    def excess(T) -> float:
+        over = stack.stack(T) - allowed * (1 + SURROGATE_RTOL)
+        return float(np.sum(over[over > 0]))
+
+    return excess
+
+
+def _settled(study, stack, grids, proposal) -> bool:
+    """Whether the current bands may stand against ``proposal`` (source to half-width):
+    within their bounds, on their drawing steps, and the proposal no cheaper.
+
+    The bounds and steps are a property of the part, not of the revision, so a
+    revision an allocation wrote meets them, and allocating it again keeps it.
+    """
+    if not all(g.holds(t) for g, t in zip(grids, stack.current, strict=True)):  # and bounds
+        return False
+    now = study.cost()
+    return study.cost(proposal) >= now - COST_RTOL * abs(now)
 
 
 def _options(study, budget_x, budget_y, yield_target, method, samples):

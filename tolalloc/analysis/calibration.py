@@ -42,8 +42,10 @@ from tolalloc.study.calibration import COUPLED, Calibration, normalisation, stac
 
 #: Machines drawn, once, to estimate the covariance of a polynomial profile's coefficients.
 POLY_MOMENT_SAMPLES = 1 << 16
-#: Newton steps of the inverse ideal camera map (the map is within 1e-3 of linear).
-INVERSE_STEPS = 4
+#: Newton steps of the inverse ideal camera map. The map is within 1e-3 of linear, so
+#: from the linear guess one step already lands at rounding (1e-13 mm on the paper's
+#: lengths, for residuals up to 0.05 mm); the second is margin.
+INVERSE_STEPS = 2
 
 
 # ----------------------------------------------------------------- geometry
@@ -212,6 +214,22 @@ class Correction:
         var = np.repeat(np.asarray(sigma, float) ** 2, mt)
         return ((G * var) @ G.T).reshape(2, mf, 2, mf)
 
+    def noise_variance(self, sigma) -> np.ndarray:
+        """The diagonal of :meth:`noise_covariance`, shape (2, mf), model units squared.
+
+        Linear in the judged points, never forming ``G``: with ``L = solve
+        diag(sigma)`` (p, 2 mt) and ``L^T = Q R`` its QR, ``G diag(sigma^2) G^T
+        = (apply R^T)(apply R^T)^T``, so the variance of each point is the sum of
+        squares of its row of ``apply R^T`` (non-negative by construction).
+        """
+        mf = len(self.judged.points)
+        if not self.fitted:
+            return np.zeros((2, mf))
+        mt = len(self.target.points)
+        scaled = self.solve * np.repeat(np.asarray(sigma, float), mt)  # (p, 2 mt)
+        r = np.linalg.qr(scaled.T, mode="r")  # (p, p): r^T r = scaled scaled^T
+        return np.sum((self.apply @ r.T) ** 2, axis=1).reshape(2, mf)
+
 
 def noise_sigma(cal: Calibration, camera) -> np.ndarray:
     """Target feature noise in model units, shape (2,): x object mm, y image mm."""
@@ -368,20 +386,35 @@ class FirstOrder:
         Residual Jacobian, model units per drawing unit (drift columns unprojected).
     offset : ndarray, shape (2, m)
         Residual of the deterministic part, model units.
-    noise : ndarray, shape (2, m, 2, m)
-        Covariance of the target noise's share, model units squared.
+    noise_var : ndarray, shape (2, m)
+        Variance of the target noise's share at each point, model units squared.
+    fit : Correction
+        The correction (for :attr:`noise`).
+    sigma : ndarray, shape (2,)
+        Target feature noise per direction, model units.
     """
 
     columns: Columns
     R: np.ndarray
     offset: np.ndarray
-    noise: np.ndarray
+    noise_var: np.ndarray
+    fit: Correction
+    sigma: np.ndarray
+
+    @property
+    def noise(self) -> np.ndarray:
+        """Covariance of the target noise's share, shape (2, m, 2, m), model units squared.
+
+        Quadratic in the points: only for a few (lengths' ends); stacks and
+        variances take :attr:`noise_var`.
+        """
+        return self.fit.noise_covariance(self.sigma)
 
     def variance(self) -> np.ndarray:
         """Residual variance per direction and point, shape (2, m), model units squared."""
         c = self.columns
         spread = np.einsum("dmk,kl,dml->dm", self.R, c.cov, self.R)
-        return spread + np.einsum("dmdm->dm", self.noise)
+        return spread + self.noise_var
 
     def rss(self, coverage: float = 3.0) -> np.ndarray:
         """First-order RSS stack per direction and point, (2, m), model units.
@@ -391,7 +424,7 @@ class FirstOrder:
         noise at ``coverage`` standard deviations.
         """
         spread = np.einsum("dmk,kl,dml->dm", self.R, self.columns.band, self.R)
-        noise = coverage**2 * np.einsum("dmdm->dm", self.noise)
+        noise = coverage**2 * self.noise_var
         return np.abs(self.offset) + np.sqrt(spread + noise)
 
     def stacks(self, coverage: float = 3.0, bender: float = 1.5) -> dict[str, np.ndarray]:
@@ -412,7 +445,7 @@ class FirstOrder:
             if name.endswith(".sin") and names[k + 1] == name[:-4] + ".cos":
                 a, b = self.R[..., k], self.R[..., k + 1]  # equal half-bands, t
                 wc += (np.hypot(a, b) - np.abs(a) - np.abs(b)) * half[k]
-        noise = coverage * np.sqrt(np.einsum("dmdm->dm", self.noise))
+        noise = coverage * np.sqrt(self.noise_var)
         return {"wc": shift + wc + noise, "rss": shift + rss, "bender": shift + bender * rss}
 
 
@@ -434,8 +467,9 @@ def first_order(
         R = fit.project(cols_T.J, cols_F.J)
         R[..., cols_F.drift] = cols_F.J[..., cols_F.drift]  # calibrated without its drift
         offset = fit.project(cols_T.offset[..., None], cols_F.offset[..., None])[..., 0]
-    noise = fit.noise_covariance(noise_sigma(cal, study.camera))
-    return FirstOrder(cols_F, R, offset + cols_F.offset_drift, noise)
+    sigma = noise_sigma(cal, study.camera)
+    noise = fit.noise_variance(sigma)
+    return FirstOrder(cols_F, R, offset + cols_F.offset_drift, noise, fit, sigma)
 
 
 def surrogate_terms(study, fo: FirstOrder, free) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -465,8 +499,7 @@ def surrogate_terms(study, fo: FirstOrder, free) -> tuple[np.ndarray, np.ndarray
     rest = np.setdiff1d(np.arange(len(fo.columns.names)), cols)
     cov = fo.columns.cov[np.ix_(rest, rest)]
     var = np.einsum("dmk,kl,dml->dm", R[..., rest], cov, R[..., rest])
-    noise = to_pixels(study, to_pixels(study, fo.noise).transpose(2, 3, 0, 1))
-    var = var + np.einsum("dmdm->dm", noise)
+    var = var + to_pixels(study, to_pixels(study, fo.noise_var))
     return R[..., cols].reshape(2 * m, -1), var.reshape(-1), to_pixels(study, fo.offset).reshape(-1)
 
 

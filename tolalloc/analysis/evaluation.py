@@ -4,6 +4,15 @@ Memory is bounded in the number of machines: :func:`evaluate_blocks` takes
 the machines a block at a time (from a DataFrame or from :func:`iter_errors`,
 which reads the errors CSV in chunks) and yields one DataFrame per block;
 :func:`write_blocks` streams them out as CSV or as one JSON array.
+
+The study's rail tables (``profile = "table"``) are applied along the travel,
+on top of each machine's constant value for that source. When the study is
+calibrated (any model but ``none``), every machine is also evaluated at the
+calibration target: the correction is fitted to its exact errors there (no
+target noise and no drift are drawn: the given errors are the machine both
+when calibrated and when inspecting), and the residual is reported at the
+target (what the fit leaves at its own features) and at the points, in rows
+told apart by ``set``.
 """
 
 from __future__ import annotations
@@ -17,7 +26,9 @@ import pandas as pd
 from numpy.typing import ArrayLike
 
 from tolalloc import arguments
+from tolalloc.analysis.calibration import Correction, to_pixels
 from tolalloc.errors import ParameterError, StudyError
+from tolalloc.model.profiles import RailProfiles
 from tolalloc.study.csvio import read_numeric_csv
 
 if TYPE_CHECKING:
@@ -26,6 +37,10 @@ if TYPE_CHECKING:
 #: Machines per block: 2048 machines at the paper's 121 points is about 14 MB of output.
 BLOCK = 2048
 COLUMNS = ("row", "x_mm", "y_mm", "err_x_mm", "err_y_mm", "err_x_px", "err_y_px")
+#: Columns of a calibrated study: ``set`` (``target`` or ``field``) and the residual ``res_*``.
+CALIBRATED_COLUMNS = COLUMNS[:1] + ("set",) + COLUMNS[1:] + (
+    "res_x_mm", "res_y_mm", "res_x_px", "res_y_px",
+)  # fmt: skip
 
 
 def evaluate(study: Study, errors: pd.DataFrame, points: ArrayLike | None = None) -> pd.DataFrame:
@@ -47,7 +62,13 @@ def evaluate(study: Study, errors: pd.DataFrame, points: ArrayLike | None = None
     DataFrame
         ``row`` (machine, counted from 1), ``x_mm``, ``y_mm``, ``err_x_mm``
         (object mm along the scan), ``err_y_mm`` (image-plane mm),
-        ``err_x_px``, ``err_y_px``; ``n m`` rows, machine by machine.
+        ``err_x_px``, ``err_y_px`` (:data:`COLUMNS`); ``n m`` rows, machine by
+        machine. A calibrated study (:data:`CALIBRATED_COLUMNS`) gives each
+        machine ``mt`` rows at the calibration target (``set = "target"``)
+        then ``m`` at the points (``set = "field"``); ``err_*`` stay the raw
+        errors and ``res_*`` (same units) are the errors left after the
+        study's calibration: the fit's residual at the target, the calibrated
+        error at the points.
     """
     return pd.concat(list(evaluate_blocks(study, errors, points)), ignore_index=True)
 
@@ -71,6 +92,9 @@ def evaluate_blocks(
         Object points in mm; default the study's field.
     block : int
         Machines per yielded block (>= 1); a chunk larger than this is split.
+        A calibrated study yields as many machines as give ``block`` machines'
+        rows at the points alone (its target rows come on top), at least one:
+        the rows per block, and so the memory, stay those of the raw study.
 
     Yields
     ------
@@ -81,20 +105,60 @@ def evaluate_blocks(
     arguments.study(study)
     block = arguments.positive_int("block", block)
     points = study.field_mm if points is None else check_points(study, points)
+    fit = None
+    if study.calibration.n_parameters > 0:
+        # One fit judged at the target and the points together: one model call per block.
+        fit = Correction(
+            study.calibration, study.model, np.vstack([study.calibration.target_mm, points])
+        )
+        block = max(1, block * len(points) // len(fit.judged.points))
     chunks = [errors] if isinstance(errors, pd.DataFrame) else errors
     first = 1
     for chunk in chunks:
         values = _error_values(study, chunk)
         for start in range(0, len(values), block):
             part = values[start : start + block]
-            yield _block(study, part, points, first)
+            if fit is None:
+                yield _block(study, part, points, first)
+            else:
+                yield _calibrated_block(study, fit, part, first)
             first += len(part)
     if first == 1:
         raise ParameterError("errors", "expected at least one machine (row)")
 
 
+def rail_tables(study: Study, n: int) -> RailProfiles | None:
+    """The study's rail tables for ``n`` machines, or None when it has none.
+
+    Only the tables: the machines' constant rail errors stay in their error
+    vectors, which the model adds (``extra``) point by point. None keeps the
+    closed-form kernel, so a study without tables gives today's numbers bit for bit.
+
+    Parameters
+    ----------
+    study : Study
+    n : int
+        Machines in the block.
+
+    Returns
+    -------
+    RailProfiles or None
+        Values in model units (mm, rad).
+    """
+    rail = study.chain.rail_joint
+    out = None
+    for k, name in enumerate(rail.sources):
+        tol = study.tolerances.get(name)
+        if tol is not None and tol.profile == "table":
+            out = RailProfiles(n, rail.travel_mm) if out is None else out
+            scale = study.scale[study.sources.index(name)]
+            out.add_table(k, tol.table[:, 0], tol.table[:, 1] * scale)
+    return out
+
+
 def _block(study, values, points, first) -> pd.DataFrame:
-    ex, ey = study.model.image_error(values * study.scale, points)
+    rail = rail_tables(study, len(values))
+    ex, ey = study.model.image_error(values * study.scale, points, rail)
     px, py = study.camera.to_pixels(ex, ey)
     n, m = ex.shape
     return pd.DataFrame(
@@ -108,6 +172,54 @@ def _block(study, values, points, first) -> pd.DataFrame:
             "err_y_px": py.ravel(),
         }
     )
+
+
+def _calibrated_block(study, fit: Correction, values, first) -> pd.DataFrame:
+    """Raw and calibrated errors of a block at the target, then at the points."""
+    n, mt = len(values), len(fit.target.points)
+    points = fit.judged.points
+    rail = rail_tables(study, n)
+    e = np.stack(study.model.image_error(values * study.scale, points, rail))  # (2, n, m)
+    r = _residual(fit, e[:, :, :mt], e)
+    px, rpx = to_pixels(study, e), to_pixels(study, r)
+    m = len(points)
+    where = pd.Categorical.from_codes(
+        np.tile((np.arange(m) >= mt).astype(np.int8), n), ["target", "field"]
+    )
+    return pd.DataFrame(
+        {
+            "row": np.repeat(np.arange(first, first + n), m),
+            "set": where,
+            "x_mm": np.tile(points[:, 0], n),
+            "y_mm": np.tile(points[:, 1], n),
+            "err_x_mm": e[0].ravel(),
+            "err_y_mm": e[1].ravel(),
+            "err_x_px": px[0].ravel(),
+            "err_y_px": px[1].ravel(),
+            "res_x_mm": r[0].ravel(),
+            "res_y_mm": r[1].ravel(),
+            "res_x_px": rpx[0].ravel(),
+            "res_y_px": rpx[1].ravel(),
+        }
+    )
+
+
+def _residual(fit: Correction, e_target, e_judged) -> np.ndarray:
+    """:meth:`Correction.residual`, each machine's numbers independent of its block.
+
+    A BLAS product rounds a row differently with the rows around it, so the
+    sums run in a fixed order, term by term, as elementwise operations (a few
+    ms per block: the fit has few parameters).
+    """
+    n, mt = e_target.shape[1:]
+    stacked = np.moveaxis(e_target, 0, 1).reshape(n, 2 * mt)
+    theta = np.zeros((n, fit.solve.shape[0]))
+    for k in range(2 * mt):
+        theta += stacked[:, k, None] * fit.solve[:, k]
+    correction = np.zeros((n, fit.apply.shape[0]))
+    for j in range(fit.apply.shape[1]):
+        correction += theta[:, j, None] * fit.apply[:, j]
+    return e_judged - np.moveaxis(correction.reshape(n, 2, -1), 1, 0)
 
 
 def _error_values(study, errors) -> np.ndarray:

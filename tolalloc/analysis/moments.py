@@ -10,6 +10,8 @@ normal's mean lies between its band's centre and ``centre + shift``.
 
 from __future__ import annotations
 
+import math
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -23,17 +25,50 @@ def frozen_distribution(tol: Tolerance):
     """The scipy.stats distribution of a source's value, drawing units.
 
     ``shift`` moves the process: uniform, triangular and normal move whole; a
-    truncated normal's parent moves and is then cut at the band's limits.
+    truncated normal's parent moves and is then cut at the band's limits. The
+    object is shared between the calls with the same parameters: use it, do
+    not change it.
     """
-    lo, hi, mean = tol.lower, tol.upper, tol.process_mean
-    if tol.distribution == "uniform":
-        return stats.uniform(loc=lo + tol.shift, scale=hi - lo)
-    if tol.distribution == "triangular":
-        return stats.triang(c=0.5, loc=lo + tol.shift, scale=hi - lo)
-    sigma = tol.half_width / tol.coverage
-    if tol.distribution == "normal":
-        return stats.norm(loc=mean, scale=sigma)
-    return stats.truncnorm(a=(lo - mean) / sigma, b=(hi - mean) / sigma, loc=mean, scale=sigma)
+    return _frozen(*_key(tol))
+
+
+def _key(tol: Tolerance) -> tuple:
+    """What a source's distribution depends on, hashable, and exact: zeros keep
+    their sign and ints stay apart from floats (``lru_cache(typed=True)``)."""
+    moved = tol.distribution in ("uniform", "triangular")  # these take no spread
+    sigma = 0.0 if moved else tol.half_width / tol.coverage
+    values = (tol.lower, tol.upper, tol.shift, tol.process_mean, sigma)
+    signs = tuple(math.copysign(1.0, v) for v in values)
+    return (tol.distribution, *values, signs)
+
+
+# Freezing a scipy distribution costs about a millisecond (most of it scipy
+# re-formatting docstrings), and a review asks for the same few hundreds of
+# times: the stacks and the surrogate take every source's moments at every
+# candidate allocation. Frozen ones are cached; the moments, cached too, come
+# from scipy's shared distribution object, the very method a frozen one calls.
+@lru_cache(maxsize=4096, typed=True)
+def _frozen(*key):
+    dist, args = _scipy(*key)
+    return dist(**args)
+
+
+@lru_cache(maxsize=4096, typed=True)
+def _moments(*key) -> tuple[float, float]:
+    dist, args = _scipy(*key)
+    return float(dist.mean(**args)), float(dist.std(**args))
+
+
+def _scipy(distribution, lo, hi, shift, mean, sigma, signs):
+    """The scipy distribution and its parameters for a :func:`_key`."""
+    if distribution == "uniform":
+        return stats.uniform, {"loc": lo + shift, "scale": hi - lo}
+    if distribution == "triangular":
+        return stats.triang, {"c": 0.5, "loc": lo + shift, "scale": hi - lo}
+    if distribution == "normal":
+        return stats.norm, {"loc": mean, "scale": sigma}
+    a, b = (lo - mean) / sigma, (hi - mean) / sigma
+    return stats.truncnorm, {"a": a, "b": b, "loc": mean, "scale": sigma}
 
 
 def mean_and_std(tol: Tolerance) -> tuple[float, float]:
@@ -50,8 +85,7 @@ def mean_and_std(tol: Tolerance) -> tuple[float, float]:
     if tol.profile == "polynomial":
         # |value - centre| <= A t with A uniform: sqrt(E[A^2] t^2) bounds the spread.
         return tol.centre, tol.half_width / np.sqrt(3.0)
-    dist = frozen_distribution(tol)
-    return float(dist.mean()), float(dist.std())
+    return _moments(*_key(tol))
 
 
 def standard_deviation(tol: Tolerance) -> float:

@@ -5,10 +5,17 @@ Samples come in blocks of :data:`BLOCK_SIZE`; block ``b`` draws from a generator
 seeded by ``SeedSequence(seed, spawn_key=(b,))`` (the ``b``-th child of
 ``SeedSequence(seed).spawn``), and block statistics are merged in block order,
 so the numbers never depend on how blocks are scheduled or grouped.
+
+Memory is bounded in the field points too: a block of machines is pushed through
+the model a run of field points at a time (:func:`points_per_block`, from the
+run's ``max_memory``). Every statistic is per point (moments) or a maximum over
+points (worst error), and the random numbers belong to the block of machines, so
+the size of the runs of points changes no bit.
 """
 
 from __future__ import annotations
 
+import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
@@ -19,8 +26,8 @@ from tolalloc import arguments
 from tolalloc.analysis import calibration
 from tolalloc.analysis.backends import LocalBackend, check_backend
 from tolalloc.analysis.sampling import InputSpace, Machines, space_for
-from tolalloc.analysis.stacks import calibrated_stacks, stacks
-from tolalloc.analysis.streaming import HIST_BINS, Moments, histogram
+from tolalloc.analysis.stacks import calibrated_stacks, stacks, target_bytes
+from tolalloc.analysis.streaming import HIST_BINS, Moments, block_points, histogram, point_slices
 from tolalloc.errors import StudyError
 
 if TYPE_CHECKING:
@@ -94,29 +101,102 @@ class BlockStats:
         )
 
 
-def pixel_errors(study: Study, machines: Machines) -> np.ndarray:
-    """Image errors ``(2, n, m)`` in pixels of sampled machines over the field."""
-    ex, ey = study.model.image_error(machines.errors, study.field_mm, machines.rail)
-    return np.stack(study.camera.to_pixels(ex, ey))
+#: Working memory of a block per machine and field point, bytes: the model's
+#: outputs and temporaries, the pixels, |error| and the moments' deviations
+#: (measured: about 48 raw, 33 calibrated; twice that).
+WORK_BYTES = {"raw": 96, "calibrated": 96}
+#: Memory a run keeps per field point, bytes: the moments of each block in flight
+#: (4 floats, and the runs' parts while they are joined), and for the whole run the
+#: field, the fold's moments and temporaries, and the first-order stacks.
+KEPT_BYTES = {"per_block": 64, "fixed": 192}
+#: The interpreter, numpy, numba's kernels and a study: what a run takes before
+#: its first block (measured: about 250 MiB).
+BASE_BYTES = 320 * 2**20
 
 
-def simulate_block(study: Study, space: InputSpace, seed: int, index: int, size: int) -> BlockStats:
+def points_per_block(
+    study: Study,
+    max_memory: int | str | None = None,
+    concurrent: int = 1,
+    machines: int = BLOCK_SIZE,
+) -> int:
+    """Field points per run of a block of machines, to stay within ``max_memory``.
+
+    Parameters
+    ----------
+    study : Study
+    max_memory : int or str, optional
+        Bytes, or a size such as ``"2G"`` (:func:`tolalloc.arguments.memory`);
+        default a quarter of this machine's memory.
+    concurrent : int
+        Blocks computed at once in this process (a LocalBackend's threads).
+    machines : int
+        Machines per block.
+
+    Returns
+    -------
+    int
+        Between 1 and the field's ``m`` points.
+
+    Raises
+    ------
+    ParameterError
+        (``max_memory``) Even the smallest run of points would exceed the limit:
+        the message gives the memory needed and the limit.
+    """
+    limit = arguments.memory("max_memory", max_memory)
+    calibrated = calibration.is_calibrated(study.calibration)
+    m = len(study.field_mm)
+    kept = KEPT_BYTES["per_block"] * (2 * concurrent + 1) + KEPT_BYTES["fixed"]
+    kept += _correction_bytes(study) if calibrated else 0
+    work = WORK_BYTES["calibrated" if calibrated else "raw"] * machines * concurrent
+    base = BASE_BYTES + (target_bytes(study) if calibrated else 0)
+    what = "a Monte Carlo run"
+    if calibrated and study.calibration.n_parameters:
+        what = f"a calibrated Monte Carlo run (target of {len(study.calibration.target_mm)} points)"
+    return block_points(m, limit, work, kept, base, what)
+
+
+def _correction_bytes(study) -> int:
+    """Per field point, the calibration's correction (its ``apply`` rows and geometry)."""
+    return 16 * int(study.calibration.n_parameters) + 64
+
+
+def pixel_errors(study: Study, machines: Machines, points: np.ndarray | None = None) -> np.ndarray:
+    """Image errors ``(2, n, m)`` in pixels of sampled machines at ``points``
+    (object mm, shape (m, 2); default the study's field)."""
+    points = study.field_mm if points is None else points
+    return study.model.pixel_error(machines.errors, points, machines.rail)
+
+
+def simulate_block(
+    study: Study,
+    space: InputSpace,
+    seed: int,
+    index: int,
+    size: int,
+    points: int | None = None,
+) -> BlockStats:
     """Statistics of block ``index`` (``size`` machines) of the run seeded ``seed``.
 
-    A calibrated study (:func:`~tolalloc.analysis.calibration.is_calibrated`)
-    judges the residual after calibration, and its measured lengths; drift and
-    target noise come from the block's generator after the machines' draws.
+    The machines go through the model ``points`` field points at a time (default
+    all at once); the numbers do not depend on it. A calibrated study
+    (:func:`~tolalloc.analysis.calibration.is_calibrated`) judges the residual
+    after calibration, and its measured lengths; drift and target noise come
+    from the block's generator after the machines' draws.
     """
     rng = block_rng(seed, index)
     machines = space.map(rng.random((size, space.dimension)))
+    m = len(study.field_mm)
+    slices = point_slices(m, m if points is None else points)
     lengths = None
     if calibration.is_calibrated(study.calibration):
-        err, lengths = calibration.inspection_errors(study, machines, rng)
+        parts, lengths = _calibrated_parts(study, machines, rng, slices)
         if not lengths.shape[1]:
             lengths = None
     else:
-        err = pixel_errors(study, machines)
-    worst = np.abs(err).max(axis=2)  # (2, n)
+        parts = (pixel_errors(study, machines, study.field_mm[s]) for s in slices)
+    worst, moments = _fold_points(parts)
     budget = np.array([study.budget.x_px, study.budget.y_px])
     within = np.all(worst <= budget[:, None], axis=0)
     if lengths is not None:
@@ -127,9 +207,75 @@ def simulate_block(study: Study, space: InputSpace, seed: int, index: int, size:
         int(within.sum()),
         tuple(_sparse(histogram(w)) for w in worst),
         worst.max(axis=1),
-        Moments.of(np.moveaxis(err, 0, -1)),
+        moments,
         None if lengths is None else Moments.of(lengths),
     )
+
+
+def _fold_points(parts) -> tuple[np.ndarray, Moments]:
+    """Each machine's worst |error| (2, n) and per-point moments over runs of points."""
+    worst, means, m2s = None, [], []
+    for err in parts:  # (2, n, b)
+        w = np.abs(err).max(axis=2)
+        worst = w if worst is None else np.maximum(worst, w)
+        part = Moments.of(np.moveaxis(err, 0, -1))
+        means.append(part.mean)
+        m2s.append(part.m2)
+        del err, part
+    n = worst.shape[1]
+    return worst, Moments(n, np.concatenate(means), np.concatenate(m2s))
+
+
+def _calibrated_parts(study: Study, machines: Machines, rng, slices):
+    """:func:`~tolalloc.analysis.calibration.inspection_errors`, a run of field points at a time.
+
+    Draws the drift and the target noise from ``rng`` in its order, fits every
+    machine once, then yields the residual pixels (2, n, b) of each run; the
+    correction is summed parameter by parameter, so that no run's size changes a
+    bit. Returns ``(runs, lengths_um)``, lengths (n, k) as inspection_errors.
+    """
+    cal, model = study.calibration, study.model
+    fit = calibration.correction_for(study, cal)
+    n, mf = len(machines.errors), len(study.field_mm)
+    drift = None
+    if cal.drift:
+        drift = calibration.drift_errors(study, cal, rng.random((n, len(cal.drift))))
+    sigma = calibration.noise_sigma(cal, study.camera)
+    noise = None
+    if fit.fitted and np.any(sigma > 0):
+        noise = rng.standard_normal((2, n, len(fit.target.points))) * sigma[:, None, None]
+    judged = machines.errors if drift is None else machines.errors + drift
+    theta = None
+    if fit.fitted:
+        e_T = np.stack(model.image_error(machines.errors, fit.target.points, machines.rail))
+        if noise is not None:
+            e_T = e_T + noise
+        theta = np.moveaxis(e_T, 0, 1).reshape(n, -1) @ fit.solve.T  # (n, p): one fit a machine
+    apply = fit.apply.reshape(2, len(fit.judged.points), -1)
+
+    def residual(rows):
+        e = np.stack(model.image_error(judged, fit.judged.points[rows], machines.rail))
+        for k in range(0 if theta is None else theta.shape[1]):
+            e -= theta[None, :, k, None] * apply[:, None, rows, k]
+        return e
+
+    # The lengths' ends go through the model with the first run (one call less a
+    # block; each point's errors are the same bits whatever points it is called with).
+    b = len(range(mf)[slices[0]])
+    first = residual(np.r_[np.arange(mf)[slices[0]], np.arange(mf, len(fit.judged.points))])
+    lengths = np.zeros((n, 0))
+    if cal.measurands:
+        ends = calibration.split_geometry(fit.judged, mf)
+        lengths = 1e3 * calibration.length_errors(model, cal, ends, first[:, :, b:])
+    held = [calibration.to_pixels(study, first[:, :, :b])]
+    del first
+
+    def runs():
+        yield held.pop()  # not kept while the later runs are computed
+        for s in slices[1:]:
+            yield calibration.to_pixels(study, residual(s))
+
+    return runs(), lengths
 
 
 def _sparse(counts):
@@ -137,9 +283,17 @@ def _sparse(counts):
     return idx, counts[idx]
 
 
-def block_task(study: Study, seed: int, index: int, size: int) -> BlockStats:
-    """One block, as a backend runs it (the input space is built once per process)."""
-    return simulate_block(study, space_for(study), seed, index, size)
+def block_task(
+    study: Study, seed: int, index: int, size: int, points: int | None = None
+) -> BlockStats:
+    """One block, as a backend runs it (the input space is built once per process).
+
+    ``points`` field points at a time; default as many as this machine's
+    default memory limit allows with a block on every core.
+    """
+    if points is None:
+        points = points_per_block(study, None, os.cpu_count() or 1, size)
+    return simulate_block(study, space_for(study), seed, index, size, points)
 
 
 def run_blocks(
@@ -150,6 +304,7 @@ def run_blocks(
     progress: Progress | None = None,
     total: BlockStats | None = None,
     backend: LocalBackend | DaskBackend | None = None,
+    points: int | None = None,
 ) -> BlockStats:
     """Blocks ``first, first + 1, ...`` of the given sizes, folded in block order.
 
@@ -171,6 +326,9 @@ def run_blocks(
         Where the blocks are computed (default: this machine's cores). Results
         come back in block order and are folded in that order, so every backend,
         worker count and schedule gives the same bits.
+    points : int, optional
+        Field points per run of a block (:func:`points_per_block`; default that
+        of the default memory limit); no bit depends on it.
 
     Returns
     -------
@@ -178,7 +336,7 @@ def run_blocks(
         Of blocks ``0 .. first + len(sizes) - 1`` when ``total`` is given.
     """
     backend = LocalBackend() if backend is None else backend
-    jobs = [(seed, first + k, size) for k, size in enumerate(sizes)]
+    jobs = [(seed, first + k, size, points) for k, size in enumerate(sizes)]
     done = 0 if total is None else total.n
     planned = done + int(sum(sizes))
     for block in backend.map(block_task, study, jobs):
@@ -200,6 +358,7 @@ def simulate(
     progress: Progress | None = None,
     workers: int | None = None,
     backend: LocalBackend | DaskBackend | None = None,
+    max_memory: int | str | None = None,
 ) -> SimulationResult:
     """Monte Carlo run: machines drawn within their bands, yield against the budget.
 
@@ -223,6 +382,10 @@ def simulate(
     backend : LocalBackend or DaskBackend, optional
         Where the blocks run (default: a LocalBackend with ``workers`` threads);
         the numbers do not depend on it.
+    max_memory : int or str, optional
+        Memory limit of the run, bytes or a size such as ``"2G"`` (default a
+        quarter of this machine's memory): it sets how many field points a block
+        of machines is computed at at once, and changes no bit.
 
     Returns
     -------
@@ -233,7 +396,8 @@ def simulate(
     Raises
     ------
     ParameterError
-        An argument out of range (named by the error's ``parameter``).
+        An argument out of range (named by the error's ``parameter``), or a
+        field too large for ``max_memory`` (the message gives both sizes).
     StudyError
         The study has no tolerance to vary.
     """
@@ -247,32 +411,47 @@ def simulate(
     backend = LocalBackend(workers) if backend is None else check_backend(backend)
     if space_for(study).dimension == 0:
         raise StudyError("the study has no tolerances to vary", str(study.path), "[tolerances]")
-    first_order = _first_order(study)
+    limit = arguments.memory("max_memory", max_memory)
+    points = points_per_block(study, limit, concurrent_blocks(backend))  # before any block
+    first_order = _first_order(study, limit)
     if samples == "auto":
-        return _simulate_auto(study, seed, progress, backend, first_order)
-    stats = run_blocks(study, seed, 0, block_sizes(samples), progress, backend=backend)
+        return _simulate_auto(study, seed, progress, backend, first_order, points)
+    stats = run_blocks(
+        study, seed, 0, block_sizes(samples), progress, backend=backend, points=points
+    )
     return SimulationResult(study, seed, stats, first_order)
 
 
-def _first_order(study: Study) -> dict:
+def concurrent_blocks(backend) -> int:
+    """Blocks a backend computes at once in one process (a Dask worker: one)."""
+    if getattr(backend, "name", "local") != "local":
+        return 1
+    return max(1, int(getattr(backend, "workers", 1)))
+
+
+def _first_order(study: Study, max_memory: int | None = None) -> dict:
     """The first-order stacks at their worst field point (x, y px), and per measurand (um)."""
     if not calibration.is_calibrated(study.calibration):
-        return {k: v.max(axis=1) for k, v in stacks(study).items()}
-    out = calibrated_stacks(study)
+        return {k: v.max(axis=1) for k, v in stacks(study, max_memory=max_memory).items()}
+    out = calibrated_stacks(study, max_memory=max_memory)
     lengths = out.pop("length_rss_um")
     return {k: v.max(axis=1) for k, v in out.items()} | {"length_rss_um": lengths}
 
 
-def _simulate_auto(study, seed, progress, backend, first_order):
+def _simulate_auto(study, seed, progress, backend, first_order, points):
     from tolalloc.analysis.results import SimulationResult
 
-    stats = run_blocks(study, seed, 0, block_sizes(AUTO["start"]), progress, backend=backend)
+    stats = run_blocks(
+        study, seed, 0, block_sizes(AUTO["start"]), progress, backend=backend, points=points
+    )
     result = SimulationResult(study, seed, stats, first_order, auto=True)
     while stats.n < AUTO["max"]:
         # Doubling keeps every block full, so the fold continues exactly as a
         # fixed-size run of the same length would.
         first = stats.n // BLOCK_SIZE
-        stats = run_blocks(study, seed, first, block_sizes(stats.n), progress, stats, backend)
+        stats = run_blocks(
+            study, seed, first, block_sizes(stats.n), progress, stats, backend, points
+        )
         previous, result = result, SimulationResult(study, seed, stats, first_order, auto=True)
         lo, hi = result.yield_ci
         changes = [

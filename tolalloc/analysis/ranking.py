@@ -21,8 +21,15 @@ from SALib.sample import sobol as salib_sample
 from tolalloc import arguments
 from tolalloc.analysis import calibration
 from tolalloc.analysis.backends import LocalBackend, check_backend
-from tolalloc.analysis.montecarlo import BLOCK_SIZE, pixel_errors
+from tolalloc.analysis.montecarlo import (
+    BLOCK_SIZE,
+    concurrent_blocks,
+    pixel_errors,
+    points_per_block,
+)
 from tolalloc.analysis.sampling import InputSpace, space_for
+from tolalloc.analysis.streaming import point_slices
+from tolalloc.arguments import format_bytes
 from tolalloc.errors import ParameterError, StudyError, TolallocError
 from tolalloc.jsonable import records
 
@@ -40,6 +47,9 @@ OUTPUTS = {
 POINT_OUTPUTS = {"x": "x error at the point, px", "y": "y error at the point, px"}
 RESAMPLES = 100
 CONF_LEVEL = 0.95
+#: The most model evaluations (machines times field points) a ranking may take:
+#: about half an hour at the paper machine's 5 million a second.
+MAX_EVALUATIONS = 10**10
 
 
 def check_power_of_two(n, parameter: str) -> int:
@@ -114,20 +124,26 @@ def _unique(items):
     return list(dict.fromkeys(items))
 
 
-def model_task(study: Study, point_index: int | None, u: np.ndarray) -> np.ndarray:
+def model_task(
+    study: Study, point_index: int | None, u: np.ndarray, points: int | None = None
+) -> np.ndarray:
     """Outputs (k, n_outputs) of unit samples ``u``, as a backend runs it.
 
     A calibrated study's outputs are its residual after calibration, with the
     target noise and drift at zero (they are not factors of the ranking), and
     ``combined`` is the worst ratio to every budget that is set, measured
-    lengths included.
+    lengths included. A raw study's field is taken ``points`` points at a time
+    (default all); the maxima do not depend on it.
     """
     machines = space_for(study).map(u)
     lengths = None
     if calibration.is_calibrated(study.calibration):
         err, lengths = _calibrated_outputs(study, machines)
+    elif point_index is not None:
+        err = pixel_errors(study, machines, study.field_mm[point_index : point_index + 1])
+        return np.stack([err[0, :, 0], err[1, :, 0]])
     else:
-        err = pixel_errors(study, machines)  # (2, k, m)
+        return _raw_outputs(study, machines, points)
     if point_index is not None:
         return np.stack([err[0, :, point_index], err[1, :, point_index]])
     budget = np.array([study.budget.x_px, study.budget.y_px])
@@ -136,6 +152,78 @@ def model_task(study: Study, point_index: int | None, u: np.ndarray) -> np.ndarr
     if lengths is not None and lengths.shape[1]:
         combined = np.maximum(combined, np.abs(lengths).max(axis=1) / study.budget.length_um)
     return np.vstack([worst, combined[None]])
+
+
+def _raw_outputs(study: Study, machines, points: int | None) -> np.ndarray:
+    """Worst |x|, |y| and combined ratio (3, k) over the field, a run of points at a time."""
+    m = len(study.field_mm)
+    budget = np.array([study.budget.x_px, study.budget.y_px])
+    out = None
+    for rows in point_slices(m, m if points is None else points):
+        err = np.abs(pixel_errors(study, machines, study.field_mm[rows]))  # (2, k, b)
+        part = np.vstack([err.max(axis=2), (err / budget[:, None, None]).max(axis=(0, 2))[None]])
+        out = part if out is None else np.maximum(out, part)
+    return out
+
+
+def check_size(study: Study, evaluations: int, max_memory: int | str | None = None) -> int:
+    """Field points per run of a ranking, or a ParameterError if it cannot be done.
+
+    Refused, before any model run: more than :data:`MAX_EVALUATIONS` machine-points
+    (too long), or a calibrated study whose outputs at every field point do not
+    fit ``max_memory`` for one block (the residual is fitted over the whole field).
+
+    Parameters
+    ----------
+    study : Study
+    evaluations : int
+        Machines the ranking runs.
+    max_memory : int or str, optional
+        Bytes or a size such as ``"2G"``.
+
+    Returns
+    -------
+    int
+        Points per run (:func:`~tolalloc.analysis.montecarlo.points_per_block`).
+    """
+    m = len(study.field_mm)
+    if evaluations * m > MAX_EVALUATIONS:
+        raise ParameterError(
+            "samples",
+            f"{evaluations} machines over {m} field points are {evaluations * m:.3g} model "
+            f"evaluations, more than the {MAX_EVALUATIONS:.0e} a ranking may take; use fewer "
+            "samples, a coarser [field] or --point",
+        )
+    points = points_per_block(study, max_memory)
+    if calibration.is_calibrated(study.calibration) and points < m:
+        need = 6 * 8 * BLOCK_SIZE * m
+        raise ParameterError(
+            "max_memory",
+            f"ranking a calibrated study over {m} field points needs about {format_bytes(need)} "
+            f"a block, more than the limit allows; use a coarser [field] or --point",
+        )
+    return points
+
+
+def check_sobol(
+    study: Study,
+    samples: int,
+    groups: str = "source",
+    second_order: bool = False,
+    point: tuple[float, float] | None = None,
+    max_memory: int | str | None = None,
+) -> None:
+    """Refuse, before any model run, a ranking too long or too large (:func:`check_size`).
+
+    The arguments are :func:`sobol`'s; a raw study ranked at one ``point`` is
+    never refused (one point a machine).
+    """
+    if point is not None and not calibration.is_calibrated(study.calibration):
+        return
+    space = space_for(study)
+    names = space.groups if groups == "source" else joint_groups(study, space)
+    g = len(_unique(names))
+    check_size(study, samples * ((2 * g + 2) if second_order else (g + 2)), max_memory)
 
 
 def _calibrated_outputs(study: Study, machines) -> tuple[np.ndarray, np.ndarray]:
@@ -155,14 +243,16 @@ def study_model(
     study: Study,
     point: tuple[float, float] | None = None,
     backend: LocalBackend | DaskBackend | None = None,
+    points: int | None = None,
 ) -> Callable[[np.ndarray], dict]:
-    """Unit samples to the study's outputs, evaluated block by block on ``backend``."""
+    """Unit samples to the study's outputs, evaluated block by block on ``backend``
+    (``points`` field points at a time, default all)."""
     backend = LocalBackend() if backend is None else backend
     point_index = None if point is None else _nearest_point(study, point)
     keys = POINT_OUTPUTS if point_index is not None else OUTPUTS
 
     def model(u):
-        jobs = [(point_index, u[i : i + BLOCK_SIZE]) for i in range(0, len(u), BLOCK_SIZE)]
+        jobs = [(point_index, u[i : i + BLOCK_SIZE], points) for i in range(0, len(u), BLOCK_SIZE)]
         out = np.concatenate(list(backend.map(model_task, study, jobs)), axis=1)
         return dict(zip(keys, out, strict=True))
 
@@ -197,6 +287,7 @@ def sobol(
     point: tuple[float, float] | None = None,
     workers: int | None = None,
     backend: LocalBackend | DaskBackend | None = None,
+    max_memory: int | str | None = None,
 ) -> SobolResult:
     """Sobol indices of the study's worst-over-field errors (or at one ``point``).
 
@@ -219,6 +310,9 @@ def sobol(
         Threads of the default LocalBackend (default: the machine's cores).
     backend : LocalBackend or DaskBackend, optional
         Where the model runs (default: ``workers`` threads here); same numbers.
+    max_memory : int or str, optional
+        Memory limit, bytes or a size such as ``"2G"`` (default a quarter of this
+        machine's): the field is taken a run of points at a time.
 
     Returns
     -------
@@ -229,7 +323,8 @@ def sobol(
     Raises
     ------
     ParameterError
-        An argument out of range (named by the error's ``parameter``).
+        An argument out of range (named by the error's ``parameter``), or a
+        ranking too long or too large for ``max_memory`` (:func:`check_size`).
     StudyError
         The study has no tolerance to vary.
     TolallocError
@@ -247,8 +342,10 @@ def sobol(
     if point is not None:
         _nearest_point(study, point)  # before any model run
     group_names = space.groups if groups == "source" else joint_groups(study, space)
+    check_sobol(study, samples, groups, second_order, point, max_memory)
+    points = points_per_block(study, max_memory, concurrent_blocks(backend))
     t = time.perf_counter()
-    model = study_model(study, point, backend)
+    model = study_model(study, point, backend, points)
     indices, timing = sobol_indices(space.names, group_names, model, samples, seed, second_order)
     timing["total_s"] = time.perf_counter() - t
     return SobolResult(study, indices, samples, seed, groups, second_order, point, timing)

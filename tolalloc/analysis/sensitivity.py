@@ -1,5 +1,10 @@
 """First-order sensitivities: the paper's Tables 2 and 3 evaluated over the
-field, and Fig. 5's shares of each source within its group."""
+field, and Fig. 5's shares of each source within its group.
+
+The tables are maxima over the field, taken a run of points at a time
+(:func:`jacobian_runs`): memory is bounded in the field's size, and a maximum
+does not depend on the runs.
+"""
 
 from __future__ import annotations
 
@@ -10,11 +15,46 @@ import pandas as pd
 from numpy.typing import ArrayLike
 
 from tolalloc import arguments
+from tolalloc.analysis.streaming import block_points, point_slices
 
 if TYPE_CHECKING:
     from tolalloc.study.loader import Study
 
 DIRECTIONS = ("x", "y")
+#: Working bytes per point and source of the Jacobian and what is made of it:
+#: the chain's frames and generator actions, J, its pixels and their products
+#: with the bands (measured: about 160 per point and source; with a margin).
+JACOBIAN_WORK = 320
+#: What a process takes before the first run of points (interpreter, numpy, study).
+JACOBIAN_BASE = 320 * 2**20
+
+
+def jacobian_runs(study: Study, m: int | None = None, max_memory: int | str | None = None):
+    """Runs of ``m`` points (default the field's) for Jacobians within ``max_memory``.
+
+    Parameters
+    ----------
+    study : Study
+    m : int, optional
+        Points.
+    max_memory : int or str, optional
+        Bytes or a size such as ``"2G"``; default a quarter of this machine's memory.
+
+    Returns
+    -------
+    list of slice
+        Consecutive runs covering ``0 .. m - 1``.
+
+    Raises
+    ------
+    ParameterError
+        (``max_memory``) The limit is too small for even a short run.
+    """
+    limit = arguments.memory("max_memory", max_memory)
+    m = len(study.field_mm) if m is None else m
+    work = JACOBIAN_WORK * (len(study.sources) + 4)
+    size = block_points(m, limit, work, 64, JACOBIAN_BASE, "the first-order sensitivities")
+    return point_slices(m, size)
 
 
 def jacobian_px(study: Study, points: ArrayLike | None = None) -> np.ndarray:
@@ -39,13 +79,16 @@ def jacobian_px(study: Study, points: ArrayLike | None = None) -> np.ndarray:
     return J * study.scale / pitch[:, None, None]
 
 
-def sensitivity_table(study: Study) -> pd.DataFrame:
+def sensitivity_table(study: Study, max_memory: int | str | None = None) -> pd.DataFrame:
     """Largest |sensitivity| over the study's field, per source and direction.
 
     Parameters
     ----------
     study : Study
         The loaded study (:func:`tolalloc.load_study`).
+    max_memory : int or str, optional
+        Memory limit, bytes or a size such as ``"2G"`` (default a quarter of
+        this machine's): the field is taken a run of points at a time.
 
     Returns
     -------
@@ -57,8 +100,7 @@ def sensitivity_table(study: Study) -> pd.DataFrame:
         direction (the paper's Fig. 5).
     """
     arguments.study(study)
-    max_abs = np.abs(study.model.jacobian(study.field_mm)).max(axis=1)
-    max_px = np.abs(jacobian_px(study)).max(axis=1)
+    max_abs, max_px = _field_maxima(study, max_memory)
     kinds = np.array(study.kinds)
     rows = []
     for d, direction in enumerate(DIRECTIONS):
@@ -81,7 +123,22 @@ def sensitivity_table(study: Study) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
-def calibration_table(study: Study) -> pd.DataFrame:
+def _field_maxima(study, max_memory) -> tuple[np.ndarray, np.ndarray]:
+    """Largest |J| (2, S) over the field in model units and in pixels, run by run."""
+    pitch = np.array([study.camera.scan_pitch_mm, study.camera.pixel_pitch_mm])
+    max_abs = max_px = None
+    for rows in jacobian_runs(study, None, max_memory):
+        J = np.abs(study.model.jacobian(study.field_mm[rows]))
+        a = J.max(axis=1)
+        # As jacobian_px scales, per element: the maximum of the scaled values.
+        b = (J * study.scale / pitch[:, None, None]).max(axis=1)
+        max_abs = a if max_abs is None else np.maximum(max_abs, a)
+        max_px = b if max_px is None else np.maximum(max_px, b)
+        del J
+    return max_abs, max_px
+
+
+def calibration_table(study: Study, max_memory: int | str | None = None) -> pd.DataFrame:
     """What the study's calibration removes of each first-order column.
 
     Columns are the sources and, for a rail profile, its terms (``delta23sx.sin``,
@@ -91,6 +148,9 @@ def calibration_table(study: Study) -> pd.DataFrame:
     Parameters
     ----------
     study : Study
+    max_memory : int or str, optional
+        Memory limit, bytes or a size such as ``"2G"``: the field is taken a
+        run of points at a time (:func:`tolalloc.analysis.stacks.calibrated_runs`).
 
     Returns
     -------
@@ -105,10 +165,18 @@ def calibration_table(study: Study) -> pd.DataFrame:
         half-band, raw and after calibration, pixels.
     """
     from tolalloc.analysis import calibration  # it imports this module
+    from tolalloc.analysis.stacks import calibrated_runs
 
     arguments.study(study)
-    raw, cal, removed, names = calibration.removed_share(study, study.calibration)
-    half = np.sqrt(np.diag(calibration.first_order(study, study.calibration).columns.band))
+    raw = cal = None
+    for rows in calibrated_runs(study, max_memory):
+        r, c, _, names = calibration.removed_share(study, study.calibration, study.field_mm[rows])
+        raw = r if raw is None else np.maximum(raw, r)
+        cal = c if cal is None else np.maximum(cal, c)
+    with np.errstate(divide="ignore", invalid="ignore"):  # as removed_share, of the maxima
+        removed = np.where(raw > 0, 100.0 * (1.0 - cal / raw), 0.0)
+    one = study.field_mm[:1]  # the bands do not depend on the points
+    half = np.sqrt(np.diag(calibration.first_order(study, study.calibration, one).columns.band))
     rows = []
     for d, direction in enumerate(DIRECTIONS):
         for k, name in enumerate(names):

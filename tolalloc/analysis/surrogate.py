@@ -171,10 +171,10 @@ class Stackup:
             G = np.abs(A)
             band_half = np.sqrt(np.diag(cols.band))
             rest = np.setdiff1d(np.arange(len(cols.names)), [cols.names.index(s) for s in free])
-            noise = calibration.to_pixels(
-                study, calibration.to_pixels(study, fo.noise).transpose(2, 3, 0, 1)
-            )
-            noise_sd = np.sqrt(np.einsum("dmdm->dm", noise)).reshape(-1)
+            # The noise's variance per point (2, m), in px^2: only the diagonal of its
+            # covariance enters a worst-case row, so the (2m)^2 matrix is never built.
+            noise_var = calibration.to_pixels(study, calibration.to_pixels(study, fo.noise_var))
+            noise_sd = np.sqrt(noise_var).reshape(-1)
             spread = np.abs(R[:, rest]) @ band_half[rest] + coverage * noise_sd
         return cls._assemble(
             study, method, coverage, free, locked, G, locked_px, spread, np.abs(mean), half[fi]
@@ -213,6 +213,18 @@ class Stackup:
         """How far each row's stack exceeds its budget (px, shape (R,); <= 0 where it fits)."""
         return self.stack(T) - np.asarray(budget_px)[self.direction]
 
+    def insensitive(self) -> np.ndarray:
+        """Which free sources the stack does not see (bool, shape (F,)).
+
+        A source whose largest term at its upper bound is below 1e-10 of the largest
+        source's: its Jacobian (after calibration, its residual's) is zero everywhere
+        to rounding, so its band is free up to its cap.
+        """
+        if not self.free:
+            return np.zeros(0, dtype=bool)
+        effect = np.max(np.abs(self.G), axis=0, initial=0.0) * self.upper
+        return effect <= 1e-10 * max(float(effect.max()), np.finfo(float).tiny)
+
     def within_bounds(self, T) -> bool:
         """Whether free half-widths ``T`` lie within ``[lower, upper]`` (to rounding)."""
         T = np.asarray(T, dtype=float)
@@ -237,9 +249,11 @@ def _locked_terms(R, cols, groups, method: str, coverage: float) -> np.ndarray:
 def _bounds(study, free):
     """Lower and upper half-width of each free source (drawing units, shape (F,) each).
 
-    A source's ``min`` (default: one drawing step) and ``max`` (default:
-    ``loosest_factor`` times its current band); the lower bound also keeps a
-    shifted mean strictly inside its band.
+    A source's ``min`` (default: one drawing step) and ``max`` (default: its kind's
+    general tolerance, or ``loosest_factor`` times its current band where that is
+    tighter); the lower bound also keeps a shifted mean strictly inside its band.
+    Without ``loosest_factor`` neither bound depends on the current band, so every
+    revision of a part has the same bounds.
     """
     settings = study.allocation
     lower, upper = [], []
@@ -249,10 +263,15 @@ def _bounds(study, free):
         tol = study.tolerances[name]
         lo = tol.min_band if tol.min_band is not None else settings.step(kind)
         lo = max(lo, abs(tol.shift) * (1 + 1e-9))
-        hi = tol.max_band if tol.max_band is not None else settings.loosest_factor * tol.half_width
+        hi, what = tol.max_band, "max"
+        if hi is None:
+            hi, what = settings.general(kind), f"[allocation] general_{kind}"
+            if settings.loosest_factor is not None:
+                hi = min(hi, settings.loosest_factor * tol.half_width)
+                what += " or loosest_factor x band"
         if hi <= lo:
             raise StudyError(
-                f"max ({hi:g}) must exceed min ({lo:g})", str(study.path), f"[tolerances] {name}"
+                f"{what} ({hi:g}) must exceed min ({lo:g})", str(study.path), f"[tolerances] {name}"
             )
         lower.append(lo)
         upper.append(hi)
@@ -331,22 +350,20 @@ def explain_infeasible(s: Stackup, budget_px, shown: int = 3) -> str:
         d, p = "xy"[s.direction[r]], P[s.point[r]]
         need = budget_px[s.direction[r]] + slack[r]
         lines.append(
-            f"  {d} at ({p[0]:g}, {p[1]:g}) mm needs {need:.3g} px; "
-            + ", ".join(_users(s, r, s.lower))
+            f"  {d} at ({p[0]:g}, {p[1]:g}) mm needs {need:.3g} px; " + ", ".join(_users(s, r))
         )
     return "\n".join(lines)
 
 
-def _users(s: Stackup, r: int, T, shown: int = 4) -> list[str]:
-    """The sources that use up row r: locked at their band, free at ``T``."""
+def _users(s: Stackup, r: int, shown: int = 4) -> list[str]:
+    """The sources that use up row r: locked at their band, free at their min."""
     study = s.study
     parts = []
     for k, name in enumerate(s.locked):
         t = study.tolerances[name].half_width
         parts.append((s.locked_px[r, k], name, "locked", t))
     for i, name in enumerate(s.free):
-        how = "at its min" if np.isclose(T[i], s.lower[i]) else "free"
-        parts.append((abs(s.G[r, i]) * T[i], name, how, T[i]))
+        parts.append((abs(s.G[r, i]) * s.lower[i], name, "at its min", s.lower[i]))
     parts.sort(key=lambda p: -p[0])
     out = [
         f"{name} ({how}, {t:g} {study.drawing_units(name)}) {a:.3g} px"

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 
 @dataclass(frozen=True)
 class LineScanCamera:
@@ -45,6 +47,23 @@ class LineScanCamera:
         dyi_du = f * (1.0 + 3.0 * self.k1 * u * u)  # f * D(y), paper eq. 18
         return dyi_du / w, -dyi_du * u / w
 
-    def to_pixels(self, err_x_mm, err_y_mm):
-        """Image error in pixels: x per scan line, y per sensor pixel."""
-        return err_x_mm / self.scan_pitch_mm, err_y_mm / self.pixel_pitch_mm
+    def to_pixels(self, err_x_mm, err_y_mm, out=None):
+        """Image error in pixels: x per scan line, y per sensor pixel.
+
+        Parameters
+        ----------
+        err_x_mm, err_y_mm : array_like
+            x error in object mm, y error in image-plane mm; same shape.
+        out : ndarray, shape (2, ...), optional
+            Where to write the two (it may hold the inputs themselves: in place).
+
+        Returns
+        -------
+        tuple of ndarray, or ``out``
+            The x and y errors in pixels, the same numbers either way.
+        """
+        if out is None:
+            return err_x_mm / self.scan_pitch_mm, err_y_mm / self.pixel_pitch_mm
+        np.divide(err_x_mm, self.scan_pitch_mm, out=out[0])
+        np.divide(err_y_mm, self.pixel_pitch_mm, out=out[1])
+        return out

@@ -27,8 +27,8 @@ from tolalloc.model.transforms import generator_action, invert, rotate_xyz
 #: superlinearly even where a steep pitch profile tilts the slope by percent.
 #: The count is fixed so that results never depend on the batch.
 NEWTON_STEPS = 4
-#: Most evaluations of the rail per point in the kernel, which stops each point
-#: once it has converged (three or four evaluations on the paper's rail).
+#: Most Newton steps per point in the kernel, which stops each point once solved
+#: (two on the paper's rail).
 MAX_PASSES = 8
 #: Fewer machines than this per thread are not worth a thread.
 MIN_MACHINES_PER_THREAD = 64
@@ -150,7 +150,7 @@ class ErrorModel:
         )
         return frames, imaging
 
-    def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal):
+    def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal, out=None):
         from tolalloc.model import kernels
 
         errors = np.array(errors, dtype=float, ndmin=2)
@@ -159,7 +159,7 @@ class ErrorModel:
         errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
         n, m = errors.shape[0], len(imaging.px)
-        out_x, out_y = np.empty((n, m)), np.empty((n, m))
+        out_x, out_y = (np.empty((n, m)), np.empty((n, m))) if out is None else out
 
         def rows(bounds):
             kernels.profile_image_error(
@@ -207,6 +207,35 @@ class ErrorModel:
             return self._profile_kernel(errors, points, rail, x_ideal[0], y_ideal[0])
         x_img, y_img = self.image(errors, points, rail)
         return x_img - x_ideal, y_img - y_ideal
+
+    def pixel_error(self, errors, points, rail=None):
+        """Exact image error in pixels, as :meth:`image_error` over the camera's pitches.
+
+        Parameters
+        ----------
+        errors : array_like, shape (n, S)
+            Error vectors in mm and rad, in :attr:`sources` order.
+        points : array_like, shape (m, 2)
+            Object points ``(x, y)`` in mm.
+        rail : RailProfiles or callable, optional
+            Rail errors along the travel, as for :meth:`camera_points`.
+
+        Returns
+        -------
+        ndarray, shape (2, n, m)
+            x error in scan lines, y error in sensor pixels: the same numbers as
+            ``np.stack(camera.to_pixels(*image_error(...)))``, built in one array
+            (the profile kernel writes into it) and scaled in place.
+        """
+        if isinstance(rail, RailProfiles):
+            x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
+            n, m = np.atleast_2d(errors).shape[0], len(x_ideal[0])
+            out = np.empty((2, n, m))
+            ex, ey = self._profile_kernel(errors, points, rail, x_ideal[0], y_ideal[0], out)
+        else:
+            ex, ey = self.image_error(errors, points, rail)
+            out = np.empty((2, *np.shape(ex)))
+        return self.camera.to_pixels(ex, ey, out=out)
 
     def jacobian(self, points):
         """First-order sensitivities of image error at zero error.

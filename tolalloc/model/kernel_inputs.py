@@ -11,6 +11,12 @@ from typing import NamedTuple
 
 import numpy as np
 
+#: A crossing with ``|s| <= SERIES_BOUND`` (``s`` maps the travel onto [-1, 1]) may stop
+#: by the curvature bound of :attr:`PackedRail.curvature`, which holds over
+#: ``|s| <= SERIES_BOUND + S_MARGIN``; one beyond stops only on a step below tolerance.
+SERIES_BOUND = 1.01
+S_MARGIN = 0.01
+
 
 class ChainFrames(NamedTuple):
     """The chain as the kernels compose it.
@@ -84,6 +90,17 @@ class PackedRail(NamedTuple):
         Each part's slice of ``table_x`` and ``table_y``.
     s_scale, s_offset : float
         ``s = s_scale q + s_offset`` maps the travel onto [-1, 1].
+    poly : ndarray, shape (n, 6, D + 1)
+        Per machine and component, the sum of its power series in ``s`` (constant
+        first) with the component's constant added; the kernel evaluates these, not
+        the series parts one by one.
+    poly_degree : ndarray of int64, shape (6,)
+        Each component's degree in ``poly``, -1 where it has no series.
+    curvature : ndarray, shape (n, 2)
+        Per machine ``a, b`` (1/mm^2, 1/mm) with ``a size + b`` a bound on the
+        second derivative along the rail of a point's camera-side vector, ``size``
+        bounding the vector before the rail (mm); infinite with a table (see
+        :meth:`tolalloc.model.profiles.RailProfiles.packed`).
     """
 
     constant: np.ndarray
@@ -99,3 +116,6 @@ class PackedRail(NamedTuple):
     table_len: np.ndarray
     s_scale: float
     s_offset: float
+    poly: np.ndarray
+    poly_degree: np.ndarray
+    curvature: np.ndarray

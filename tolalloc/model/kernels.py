@@ -9,12 +9,22 @@ way whatever the batch, so results never depend on chunking or threads.
 numba earns its place here: the numpy version of the same closed form makes a
 dozen passes over (n, m) temporaries and runs several times slower than this
 kernel (``python -m tolalloc.bench`` measures both against a matrix product).
+
+With rail errors that vary along the travel (:func:`profile_image_error`) the
+crossing is solved by Newton's method with the exact derivative: the profiles'
+derivatives in closed form (series, sines, tables' slopes) and forward-mode
+differentiation through the rail's rotations. The last step is taken to first
+order into the camera y and z as well, so a point stops as soon as a bound on
+the error left after that step is below its own tolerance: two evaluations of
+the rail on the paper's, where the earlier kernel needed three or four.
 """
 
 from __future__ import annotations
 
 import numba as nb
 import numpy as np
+
+from tolalloc.model.kernel_inputs import SERIES_BOUND
 
 
 def threads() -> int:
@@ -180,12 +190,15 @@ def image_error(errors, chain, img):
     return out_x, out_y
 
 
-# Rows of the per-machine scratch of _profile_machine: the points' B p, rail position,
-# previous position and camera x, part value, series variable, done flag, the camera-side
-# vector at the crossing, the rail's six errors, three angles' sines and cosines, and
-# each periodic part's sin and cos of (k anchor + phase).
-_WX, _WY, _WZ, _Q, _QPREV, _FPREV, _STEP, _ACC, _S = range(9)
-_VALS, _SIN, _COS, _PER = 9, 15, 18, 21
+# Rows of the scratch of _profile_machine, a column per point (or per distinct anchor):
+# the point's B p, its rail position and anchor (its crossing on the error-free
+# machine), its solved crossing (rail position, NaN until solved, camera y and z), the
+# size of the terms of its camera x (see _newton), one periodic part's value and derivative
+# before they are added, the rail's six errors
+# and their derivatives along the rail, the three angles' sines and cosines, and each
+# periodic part's sin and cos of (k anchor + phase).
+_WX, _WY, _WZ, _Q, _ANCHOR, _QF, _YF, _ZF, _SIZE, _ACC, _ACCD = range(11)
+_VALS, _DERS, _SIN, _COS, _PER = 11, 17, 23, 26, 29
 
 #: |angle| (rad) up to which :func:`_sincos_small` sums its series: the first omitted
 #: terms, x^9/9! and x^8/8!, are below 1e-21 of the result there, so the series is
@@ -194,8 +207,8 @@ SMALL_ANGLE = 2.0**-7
 #: |phase offset| (rad) up to which :func:`_sincos_mid` sums its series (first omitted
 #: terms x^13/13! and x^12/12!, relative 3e-20 at most).
 MID_ANGLE = 0.125
-#: The crossing solve of a point stops once its next correction is below this many
-#: rounding units of the crossing's camera x (see :func:`_profile_machine`).
+#: A point's crossing is solved once the error left after its last Newton step is
+#: below this many rounding units of its camera x (see :func:`_newton`).
 CONVERGED_ULPS = 8.0
 
 
@@ -210,72 +223,40 @@ def _sincos_small(x):
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _sincos_mid(x):
-    """``sin x, cos x`` for ``|x| <= MID_ANGLE`` (a periodic error's phase offset)."""
+    """``sin x, cos x`` for ``|x| <= MID_ANGLE`` (a periodic error's phase offset).
+
+    Constant reciprocals, not divisions: a division does not vectorise as cheaply,
+    and the last terms are far below rounding of the result anyway.
+    """
     x2 = x * x
     s = x * (
         1.0
         + x2
         * (
             -1.0 / 6.0
-            + x2 * (1.0 / 120.0 + x2 * (-1.0 / 5040.0 + x2 * (1.0 / 362880.0 - x2 / 39916800.0)))
+            + x2
+            * (1.0 / 120.0 + x2 * (-1.0 / 5040.0 + x2 * (1.0 / 362880.0 - x2 * (1.0 / 39916800.0))))
         )
     )
     c = 1.0 + x2 * (
-        -0.5 + x2 * (1.0 / 24.0 + x2 * (-1.0 / 720.0 + x2 * (1.0 / 40320.0 - x2 / 3628800.0)))
+        -0.5
+        + x2 * (1.0 / 24.0 + x2 * (-1.0 / 720.0 + x2 * (1.0 / 40320.0 - x2 * (1.0 / 3628800.0))))
     )
     return s, c
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
-def _at(c, first, length, k):
-    """``c[first + k]``, or zero past ``length`` (a series' terms above its degree)."""
-    return c[first + k] if k < length else 0.0
-
-
 @nb.njit(cache=True, nogil=True)
-def _rail_part(kind, c, first, length, k0, k1, W, anchor, table_x, table_y, part, component):
-    """Add part ``part`` of a machine's rail errors at ``W[_Q]`` to its ``component``.
+def _interp_slope(x, xp, fp):
+    """``np.interp(x, xp, fp)`` for one ``x``, with numpy's formula (same bits), and its slope.
 
-    ``c[first : first + length]`` holds the part's coefficients: a series' in
-    ``s = k0 q + k1``, constant first; a periodic part's amplitude and phase,
-    wavenumber ``k0``; for a table, entries ``first ... first + length - 1`` of
-    ``table_x``, ``table_y``. The loops over the points sit in small functions that index
-    the scratch ``W`` by row (views would cost reference counting) and vectorise;
-    nothing here allocates. A series is summed by Horner's rule four coefficients
-    a loop (zeros above its degree change no bit). A periodic part is
-    ``amplitude sin(theta + x)`` with ``theta = k anchor + phase`` and
-    ``x = k (q - anchor)`` small; a point whose ``x`` exceeds :data:`MID_ANGLE`
-    takes the library sine instead.
-    """
-    if kind == 0:
-        _fill(W, _ACC, 0.0)
-        for ch in range((length + 3) // 4 - 1, -1, -1):
-            c0, c1 = _at(c, first, length, 4 * ch), _at(c, first, length, 4 * ch + 1)
-            c2, c3 = _at(c, first, length, 4 * ch + 2), _at(c, first, length, 4 * ch + 3)
-            _horner4(W, k0, k1, c0, c1, c2, c3)
-    elif kind == 1:
-        if _periodic(W, anchor, k0, c[first], part):
-            for j in range(W.shape[1]):
-                if abs(k0 * (W[_Q, j] - anchor[j])) > MID_ANGLE:
-                    W[_ACC, j] = c[first] * np.sin(k0 * W[_Q, j] + c[first + 1])
-    else:
-        x, y = table_x[first : first + length], table_y[first : first + length]
-        for j in range(W.shape[1]):
-            W[_ACC, j] = _interp(W[_Q, j], x, y)
-    _add(W, _ACC, _VALS + component)
-
-
-@nb.njit(cache=True, nogil=True)
-def _interp(x, xp, fp):
-    """``np.interp(x, xp, fp)`` for one ``x``, with numpy's formula (same bits).
-
-    numba's own ``np.interp`` costs seconds of compilation; this is a bisection.
+    The slope is the segment's (zero beyond the ends, where the table is held
+    constant). numba's own ``np.interp`` costs seconds of compilation; this is a bisection.
     """
     n = xp.shape[0]
     if x <= xp[0]:
-        return fp[0]
+        return fp[0], 0.0
     if x >= xp[n - 1]:
-        return fp[n - 1]
+        return fp[n - 1], 0.0
     lo, hi = 0, n - 1  # xp[lo] < x < xp[hi]
     while hi - lo > 1:
         mid = (lo + hi) // 2
@@ -284,7 +265,13 @@ def _interp(x, xp, fp):
         else:
             hi = mid
     slope = (fp[lo + 1] - fp[lo]) / (xp[lo + 1] - xp[lo])
-    return slope * (x - xp[lo]) + fp[lo]
+    return slope * (x - xp[lo]) + fp[lo], slope
+
+
+@nb.njit(cache=True, nogil=True)
+def _interp(x, xp, fp):
+    """``np.interp(x, xp, fp)`` for one ``x`` (see :func:`_interp_slope`)."""
+    return _interp_slope(x, xp, fp)[0]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -294,34 +281,84 @@ def _fill(W, row, value):
 
 
 @nb.njit(cache=True, nogil=True)
-def _horner4(W, sa, sb, c0, c1, c2, c3):
-    """Four Horner steps in ``s = sa q + sb``: ``acc = acc s^4 + c3 s^3 + ... + c0``."""
+def _horner4(W, k, sa, sb, c0, c1, c2, c3, fresh):
+    """Four Horner steps of component ``k``'s series in ``s = sa q + sb`` and of its
+    q-derivative: ``p = p s^4 + c3 s^3 + ... + c0`` (``p = 0`` if ``fresh``)."""
+    v, d = _VALS + k, _DERS + k
     for j in range(W.shape[1]):
         s = sa * W[_Q, j] + sb
-        W[_ACC, j] = (((W[_ACC, j] * s + c3) * s + c2) * s + c1) * s + c0
+        p = 0.0 if fresh else W[v, j]
+        dp = 0.0 if fresh else W[d, j]
+        dp = dp * s + sa * p
+        p = p * s + c3
+        dp = dp * s + sa * p
+        p = p * s + c2
+        dp = dp * s + sa * p
+        p = p * s + c1
+        dp = dp * s + sa * p
+        p = p * s + c0
+        W[v, j] = p
+        W[d, j] = dp
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _at(c, i, k, d, length):
+    """``c[i, k, d]``, or zero past ``length`` (a series' terms above its degree)."""
+    return c[i, k, d] if d < length else 0.0
 
 
 @nb.njit(cache=True, nogil=True)
-def _periodic(W, anchor, wavenumber, amplitude, part):
-    """``acc = amplitude sin(theta + k (q - anchor))`` by the angle-sum rule and series.
+def _series(W, k, c, i, length, sa, sb):
+    """Component ``k`` and its derivative from machine ``i``'s merged power series in
+    ``s = sa q + sb``, coefficients ``c[i, k, :length]``, constant first.
 
-    ``sin theta``, ``cos theta`` are rows ``_PER + 2 part`` and the next.
-    Returns whether some point's offset exceeds :data:`MID_ANGLE`.
+    Four coefficients a loop over the points (zeros above the degree change no
+    bit). ``c`` is indexed, not sliced: a view costs more than a short loop.
     """
-    far = False
+    chunks = (length + 3) // 4
+    for ch in range(chunks - 1, -1, -1):
+        b = 4 * ch
+        c0, c1 = c[i, k, b], _at(c, i, k, b + 1, length)
+        c2, c3 = _at(c, i, k, b + 2, length), _at(c, i, k, b + 3, length)
+        _horner4(W, k, sa, sb, c0, c1, c2, c3, ch == chunks - 1)
+
+
+@nb.njit(cache=True, nogil=True)
+def _periodic(W, k, amplitude, wavenumber, phase, part):
+    """Add ``amplitude sin(k q + phase)`` and its derivative to component ``k``.
+
+    By the angle-sum rule about the anchor: ``sin(theta + x)`` with ``theta = k anchor
+    + phase`` (rows ``_PER + 2 part`` and the next hold its sine and cosine) and
+    ``x = k (q - anchor)`` small, whose sine and cosine are series; a point whose
+    ``x`` exceeds :data:`MID_ANGLE` takes the library functions instead.
+    """
     rs, rc = _PER + 2 * part, _PER + 2 * part + 1
+    slope = amplitude * wavenumber
+    far = False
     for j in range(W.shape[1]):
-        x = wavenumber * (W[_Q, j] - anchor[j])
+        x = wavenumber * (W[_Q, j] - W[_ANCHOR, j])
         far |= abs(x) > MID_ANGLE
         sx, cx = _sincos_mid(x)
-        W[_ACC, j] = amplitude * (W[rs, j] * cx + W[rc, j] * sx)
-    return far
+        st, ct = W[rs, j], W[rc, j]
+        W[_ACC, j] = amplitude * (st * cx + ct * sx)
+        W[_ACCD, j] = slope * (ct * cx - st * sx)
+    if far:
+        for j in range(W.shape[1]):
+            if abs(wavenumber * (W[_Q, j] - W[_ANCHOR, j])) > MID_ANGLE:
+                t = wavenumber * W[_Q, j] + phase
+                W[_ACC, j], W[_ACCD, j] = amplitude * np.sin(t), slope * np.cos(t)
+    for j in range(W.shape[1]):
+        W[_VALS + k, j] += W[_ACC, j]
+        W[_DERS + k, j] += W[_ACCD, j]
 
 
 @nb.njit(cache=True, nogil=True)
-def _add(W, src, dst):
+def _table(W, k, xp, fp):
+    """Add the table ``xp, fp`` (linear between entries) and its slope to component ``k``."""
     for j in range(W.shape[1]):
-        W[dst, j] += W[src, j]
+        value, slope = _interp_slope(W[_Q, j], xp, fp)
+        W[_VALS + k, j] += value
+        W[_DERS + k, j] += slope
 
 
 @nb.njit(cache=True, nogil=True)
@@ -339,147 +376,183 @@ def _angles(W, k):
                 W[_SIN + k, j], W[_COS + k, j] = np.sin(a), np.cos(a)
 
 
+@nb.njit(cache=True, nogil=True)
+def _evaluate(W, i, rail, other, full):
+    """Machine ``i``'s rail errors, their derivatives and the angles' sines and cosines at
+    the rail positions ``W[_Q]``.
+
+    ``other[k]``: component ``k`` has a periodic part or a table (its series, if any,
+    is the constant's row otherwise). Rows that do not change along the rail are
+    written only if ``full`` (once per scratch).
+    """
+    constant, degree, poly = rail.constant, rail.poly_degree, rail.poly
+    sa, sb = rail.s_scale, rail.s_offset
+    for k in range(6):
+        if degree[k] >= 0:
+            _series(W, k, poly, i, degree[k] + 1, sa, sb)
+        elif other[k] or full:
+            _fill(W, _VALS + k, constant[i, k])
+            _fill(W, _DERS + k, 0.0)
+    kinds, components, coef = rail.kinds, rail.components, rail.coef
+    for p in range(kinds.shape[0]):
+        comp = components[p]
+        if kinds[p] == 1:
+            first = rail.coef_start[p]
+            amplitude, phase = coef[i, first], coef[i, first + 1]
+            _periodic(W, comp, amplitude, rail.wavenumber[p], phase, p)
+        elif kinds[p] == 2:
+            first, length = rail.table_start[p], rail.table_len[p]
+            xp, fp = rail.table_x[first : first + length], rail.table_y[first : first + length]
+            _table(W, comp, xp, fp)
+    for k in range(3):
+        if degree[3 + k] >= 0 or other[3 + k]:
+            _angles(W, k)
+        elif full:
+            _fill(W, _SIN + k, np.sin(constant[i, 3 + k]))
+            _fill(W, _COS + k, np.cos(constant[i, 3 + k]))
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _rail_vector(W, j, q, camera_side):
+    """Point ``j``'s vector before ``A`` at rail position ``q`` and its derivative along the rail.
+
+    Forward-mode differentiation of the rotations: rotating by an angle at rate ``a``
+    adds ``a`` times the generator applied to the rotated vector.
+    """
+    s0, s1, s2 = W[_SIN, j], W[_SIN + 1, j], W[_SIN + 2, j]
+    c0, c1, c2 = W[_COS, j], W[_COS + 1, j], W[_COS + 2, j]
+    a0, a1, a2 = W[_DERS + 3, j], W[_DERS + 4, j], W[_DERS + 5, j]
+    if camera_side:  # (Rz Ry Rx)^T (w - delta - q x)
+        x = W[_WX, j] - W[_VALS, j] - q
+        y = W[_WY, j] - W[_VALS + 1, j]
+        z = W[_WZ, j] - W[_VALS + 2, j]
+        dx, dy, dz = -(W[_DERS, j] + 1.0), -W[_DERS + 1, j], -W[_DERS + 2, j]
+        x, y = c2 * x + s2 * y, c2 * y - s2 * x
+        dx, dy = c2 * dx + s2 * dy + a2 * y, c2 * dy - s2 * dx - a2 * x
+        x, z = c1 * x - s1 * z, c1 * z + s1 * x
+        dx, dz = c1 * dx - s1 * dz - a1 * z, c1 * dz + s1 * dx + a1 * x
+        y, z = c0 * y + s0 * z, c0 * z - s0 * y
+        dy, dz = c0 * dy + s0 * dz + a0 * z, c0 * dz - s0 * dy - a0 * y
+        return x, y, z, dx, dy, dz
+    x, y, z = W[_WX, j], W[_WY, j], W[_WZ, j]  # Rz Ry Rx w + delta + q x
+    y, z = c0 * y - s0 * z, s0 * y + c0 * z
+    dx, dy, dz = 0.0, -a0 * z, a0 * y
+    x, z = c1 * x + s1 * z, c1 * z - s1 * x
+    dx, dz = c1 * dx + s1 * dz + a1 * z, c1 * dz - s1 * dx - a1 * x
+    x, y = c2 * x - s2 * y, s2 * x + c2 * y
+    dx, dy = c2 * dx - s2 * dy - a2 * y, s2 * dx + c2 * dy + a2 * x
+    x, y, z = x + W[_VALS, j] + q, y + W[_VALS + 1, j], z + W[_VALS + 2, j]
+    return x, y, z, dx + W[_DERS, j] + 1.0, dy + W[_DERS + 1, j], dz + W[_DERS + 2, j]
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy")
-def _profile_machine(i, e, chain, img, rail, varies, anchor, trig, w8, work, passes, ox, oy):
+def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
+    """One Newton step, with the exact derivative, of every unsolved point's crossing.
+
+    Near the root a point's camera x is rounding noise of terms up to its ``size``
+    (row ``_SIZE``): its tolerance is :data:`CONVERGED_ULPS` rounding units of that.
+    It is solved when its step ``h`` is within the tolerance or, the derivative
+    being exact and the point within the series' bounds (``|s| <= rho``), when
+    ``(a size + b) h^2`` is below an eighth of it, ``(a, b) = curvature`` bounding
+    |v''| (:attr:`PackedRail.curvature`): the error left after the step is smaller.
+    It then takes the step into its crossing and, to first order, into its camera y
+    and z (rows ``_QF``, ``_YF``, ``_ZF``); later passes leave it alone. Branch-free,
+    so that the loop vectorises (a fifth row stored, or a row read only in one arm of
+    a selection, would stop that). Returns how many points are still to solve.
+    """
+    remaining = 0
+    inv_nominal = 1.0 / nominal
+    ulps = CONVERGED_ULPS * 2.220446049250313e-16
+    tol_q, bound_a, bound_b = ulps / abs(nominal), 8.0 * curvature[0], 8.0 * curvature[1]
+    # In locals: read from A inside the loop, they would be reloaded after every store.
+    a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
+    a10, a11, a12, a13 = A[1, 0], A[1, 1], A[1, 2], A[1, 3]
+    a20, a21, a22, a23 = A[2, 0], A[2, 1], A[2, 2], A[2, 3]
+    for j in range(W.shape[1]):
+        q = W[_Q, j]
+        x, y, z, dx, dy, dz = _rail_vector(W, j, q, camera_side)
+        f = a00 * x + a01 * y + a02 * z + a03
+        slope = a00 * dx + a01 * dy + a02 * dz
+        exact = slope * inv_nominal > 0.25  # else nearly flat or reversed: the nominal slope
+        h = -f / (slope if exact else nominal)
+        inside = abs(sa * q + sb) <= rho
+        size = W[_SIZE, j]
+        small = (bound_a * size + bound_b) * h * h <= ulps * size
+        solved = (abs(h) <= tol_q * size) | (exact & inside & small)
+        qf, yf, zf = W[_QF, j], W[_YF, j], W[_ZF, j]  # read here: kept, they vectorise
+        active = np.isnan(qf)
+        stop = active & (solved | last)
+        go_on = active & ~stop
+        x, y, z = x + h * dx, y + h * dy, z + h * dz
+        W[_QF, j] = q + h if stop else qf
+        W[_YF, j] = a10 * x + a11 * y + a12 * z + a13 if stop else yf
+        W[_ZF, j] = a20 * x + a21 * y + a22 * z + a23 if stop else zf
+        W[_Q, j] = q + h if go_on else q
+        remaining += go_on
+    return remaining
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W, w8, ox, oy):
     """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
 
-    The crossing of each point: a Newton step with the profile-free slope, then
-    guarded secant steps, all points of the machine at once, pass by pass. A point
-    stops when its next correction is within :data:`CONVERGED_ULPS` rounding units
-    of camera x (or after ``passes`` evaluations), takes that last correction into
-    its rail position, and is left alone by later passes: its numbers depend on
-    nothing but itself. ``trig`` (2 P, m) holds the sines and cosines of the
-    periodic parts' ``k anchor``; ``work`` (21 + 2 P, m) and ``w8`` (8, 3, 4) are scratch.
+    Each point's crossing by Newton's method with the exact derivative, from its
+    crossing without the rail's errors, all points at once, step by step (two on
+    the paper's rail). A periodic part is summed about the point's anchor, its
+    crossing on the error-free machine. A
+    point stops when solved (:func:`_newton`) or after ``passes`` steps; its
+    numbers depend on nothing but itself. ``trig`` (2 P, m) holds the sines and
+    cosines of the periodic parts' ``k anchor``, ``other`` (6,) flags the components
+    with a periodic part or a table, ``|s| <= rho`` is where the curvature bound
+    holds; ``W`` (``_PER + 2 P``, m) and ``w8`` (8, 3, 4) are scratch.
     """
-    px, py, m = img.px, img.py, img.px.shape[0]
+    px, py, m, P = img.px, img.py, img.px.shape[0], rail.kinds.shape[0]
     _split(e, chain.offsets, chain.n_object, chain.rail, w8)
     A, B = w8[6], w8[7]
     camera_side = chain.rail >= chain.n_object
     nominal = -A[0, 0] if camera_side else A[0, 0]
-    inv_nominal = 1.0 / nominal
-    W = work  # rows: see the _W* constants
-    scale = abs(A[0, 3])
-    for j in range(m):
-        W[_WX, j] = B[0, 0] * px[j] + B[0, 1] * py[j] + B[0, 3]
-        W[_WY, j] = B[1, 0] * px[j] + B[1, 1] * py[j] + B[1, 3]
-        W[_WZ, j] = B[2, 0] * px[j] + B[2, 1] * py[j] + B[2, 3]
-        W[_Q, j] = (
-            -(A[0, 0] * W[_WX, j] + A[0, 1] * W[_WY, j] + A[0, 2] * W[_WZ, j] + A[0, 3]) / nominal
-        )
-        scale = max(scale, abs(W[_WX, j]) + abs(W[_WY, j]) + abs(W[_WZ, j]) + abs(W[_Q, j]))
-        W[_STEP, j] = np.nan
-        W[_QPREV, j] = W[_FPREV, j] = 0.0
-    # Near the root the camera x is rounding noise of terms up to ``scale``.
-    tol = CONVERGED_ULPS * 2.220446049250313e-16 * scale * abs(inv_nominal)
-    for k in range(6):
-        _fill(W, _VALS + k, rail.constant[i, k])
-    for k in range(3):
-        if not varies[3 + k]:
-            _fill(W, _SIN + k, np.sin(rail.constant[i, 3 + k]))
-            _fill(W, _COS + k, np.cos(rail.constant[i, 3 + k]))
-    for p in range(rail.kinds.shape[0]):
+    for p in range(P):
         if rail.kinds[p] == 1:  # sin and cos of k anchor + phase, by the angle-sum rule
             phase = rail.coef[i, rail.coef_start[p] + 1]
             sp, cp = np.sin(phase), np.cos(phase)
             for j in range(m):
                 W[_PER + 2 * p, j] = trig[2 * p, j] * cp + trig[2 * p + 1, j] * sp
                 W[_PER + 2 * p + 1, j] = trig[2 * p + 1, j] * cp - trig[2 * p, j] * sp
-    # The record's fields once per machine: reading them costs reference counting.
-    kinds, components, starts, lengths = rail.kinds, rail.components, rail.coef_start, rail.coef_len
-    coef, constant = rail.coef[i], rail.constant[i]
-    tx, ty = rail.table_x, rail.table_y
-    scales = np.empty((kinds.shape[0], 2))
-    for p in range(kinds.shape[0]):
-        if kinds[p] == 0:
-            scales[p, 0], scales[p, 1] = rail.s_scale, rail.s_offset
-        else:
-            scales[p, 0], scales[p, 1] = rail.wavenumber[p], 0.0
+    curvature = rail.curvature[i, 0], rail.curvature[i, 1]
+    b00, b01, b03, b10, b11, b13 = B[0, 0], B[0, 1], B[0, 3], B[1, 0], B[1, 1], B[1, 3]
+    b20, b21, b23 = B[2, 0], B[2, 1], B[2, 3]
+    a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
+    for j in range(m):  # two loops of few stores each vectorise
+        W[_WX, j] = b00 * px[j] + b01 * py[j] + b03
+        W[_WY, j] = b10 * px[j] + b11 * py[j] + b13
+        W[_WZ, j] = b20 * px[j] + b21 * py[j] + b23
+    for j in range(m):
+        x, y, z = W[_WX, j], W[_WY, j], W[_WZ, j]
+        q = -(a00 * x + a01 * y + a02 * z + a03) / nominal  # the crossing without the rail
+        W[_Q, j], W[_ANCHOR, j], W[_QF, j] = q, anchor[j], np.nan
+        W[_SIZE, j] = abs(x) + abs(y) + abs(z) + abs(q) + abs(a03)
+    sa, sb = rail.s_scale, rail.s_offset
     for it in range(passes):
-        for k in range(6):
-            if varies[k]:
-                _fill(W, _VALS + k, constant[k])
-        for p in range(rail.kinds.shape[0]):
-            if kinds[p] == 2:
-                first, length = rail.table_start[p], rail.table_len[p]
-            else:
-                first, length = starts[p], lengths[p]
-            k0, k1, comp = scales[p, 0], scales[p, 1], components[p]
-            _rail_part(kinds[p], coef, first, length, k0, k1, W, anchor, tx, ty, p, comp)
-        for k in range(3):
-            if varies[3 + k]:
-                _angles(W, k)
-        if _crossing_pass(W, A, nominal, inv_nominal, tol, camera_side, it, it == passes - 1) == 0:
+        _evaluate(W, i, rail, other, it == 0)
+        if _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, it == passes - 1) == 0:
             break
-    f, k1 = img.focal_length_mm, img.k1
-    for j in range(m):  # the last pass left every point's errors at its rail position
-        x, y, z = _rail_vector(W, j, camera_side)
-        Y = A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + A[1, 3]
-        Z = A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + A[2, 3]
-        u = Y / (Z + f)
-        ox[j] = -(W[_Q, j] + W[_STEP, j]) * img.d_nominal - img.x_origin - img.x_ideal[j]
-        oy[j] = f * u * (1.0 + k1 * u * u) - img.y_ideal[j]
-
-
-@nb.njit(cache=True, nogil=True, inline="always")
-def _rail_vector(W, j, camera_side):
-    """Point ``j``'s vector before ``A`` at its rail position, from the rows of ``W``."""
-    s0, s1, s2 = W[_SIN, j], W[_SIN + 1, j], W[_SIN + 2, j]
-    c0, c1, c2 = W[_COS, j], W[_COS + 1, j], W[_COS + 2, j]
-    if camera_side:  # (Rz Ry Rx)^T (w - delta - q x)
-        x, y, z = (
-            W[_WX, j] - W[_VALS, j] - W[_Q, j],
-            W[_WY, j] - W[_VALS + 1, j],
-            W[_WZ, j] - W[_VALS + 2, j],
-        )
-        x, y = c2 * x + s2 * y, c2 * y - s2 * x
-        x, z = c1 * x - s1 * z, c1 * z + s1 * x
-        y, z = c0 * y + s0 * z, c0 * z - s0 * y
-        return x, y, z
-    x, y, z = W[_WX, j], W[_WY, j], W[_WZ, j]  # Rz Ry Rx w + delta + q x
-    y, z = c0 * y - s0 * z, s0 * y + c0 * z
-    x, z = c1 * x + s1 * z, c1 * z - s1 * x
-    x, y = c2 * x - s2 * y, s2 * x + c2 * y
-    return x + W[_VALS, j] + W[_Q, j], y + W[_VALS + 1, j], z + W[_VALS + 2, j]
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _crossing_pass(W, A, nominal, inv_nominal, tol, camera_side, it, last):
-    """One step of every point's crossing solve at its rail position ``W[_Q]``.
-
-    Branch-free and with few stores, so that the loop vectorises. ``W[_STEP]`` is
-    NaN while a point is solving; when it stops, its last correction, and its
-    rail position stays, so that later passes recompute its vector to the same
-    bits. Returns how many points are still to converge.
-    """
-    remaining = 0
-    secant_ok = it > 0
-    for j in range(W.shape[1]):
-        x, y, z = _rail_vector(W, j, camera_side)
-        X = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + A[0, 3]
-        q = W[_Q, j]
-        secant = (X - W[_FPREV, j]) / (q - W[_QPREV, j])
-        usable = secant_ok & (abs(secant * inv_nominal - 1.0) < 0.5)  # else rounding noise
-        step = -X / (secant if usable else nominal)
-        active = np.isnan(W[_STEP, j])
-        stop = active & ((abs(step) <= tol) | last)
-        go_on = active & ~stop
-        W[_Q, j] = q + step if go_on else q
-        W[_STEP, j] = step if stop else W[_STEP, j]
-        W[_QPREV, j], W[_FPREV, j] = q, X
-        remaining += go_on
-    return remaining
+    f, k1, d, x0 = img.focal_length_mm, img.k1, img.d_nominal, img.x_origin
+    x_ideal, y_ideal = img.x_ideal, img.y_ideal
+    for j in range(m):
+        u = W[_YF, j] / (W[_ZF, j] + f)
+        ox[j] = -W[_QF, j] * d - x0 - x_ideal[j]
+        oy[j] = f * u * (1.0 + k1 * u * u) - y_ideal[j]
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, out_y):
     """Exact image error of machines ``start ... stop - 1`` with rail errors along the travel.
 
-    The same algorithm as :meth:`tolalloc.model.error_model.ErrorModel._camera_points_along_rail`
-    (a Newton step with the profile-free slope, then guarded secant steps), but
-    each point stops once converged (:func:`_profile_machine`). Serial and free
-    of the GIL: callers run ranges of machines in threads (a ``parallel=True``
-    loop would add seconds of compilation); each machine's numbers are the same
-    whatever the range.
+    The crossing by Newton's method with the exact derivative of the rail's errors
+    (:func:`_profile_machine`); each point stops once solved, so its numbers are
+    the same whatever the batch or the other points. Serial and free of the GIL:
+    callers run ranges of machines in threads (a ``parallel=True`` loop would add
+    seconds of compilation).
 
     Parameters
     ----------
@@ -491,16 +564,18 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
     rail : PackedRail
         The rail's errors, constant and varying (:meth:`RailProfiles.packed`).
     passes : int
-        Most evaluations of the rail per point.
+        Most Newton steps per point.
     start, stop : int
         The machines (rows of ``errors``) to compute.
     out_x, out_y : (n, m)
         Receive ``err_x`` (object mm) and ``err_y`` (image-plane mm) in those rows.
     """
     m, P = img.px.shape[0], rail.kinds.shape[0]
-    varies = np.zeros(6, dtype=np.bool_)
+    other = np.zeros(6, dtype=np.bool_)
     for p in range(P):
-        varies[rail.components[p]] = True
+        if rail.kinds[p] != 0:
+            other[rail.components[p]] = True
+    rho = SERIES_BOUND  # the same for every point: its numbers depend on it alone
     # Each point's profile-free crossing anchors the periodic parts' phases.
     anchor = np.empty(m)
     for j in range(m):
@@ -510,7 +585,7 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
         for j in range(m):
             trig[2 * p, j] = np.sin(rail.wavenumber[p] * anchor[j])
             trig[2 * p + 1, j] = np.cos(rail.wavenumber[p] * anchor[j])
-    work = np.empty((_PER + 2 * P, m))
+    W = np.empty((_PER + 2 * P, m))
     w8 = np.empty((8, 3, 4))
     for i in range(start, stop):
         _profile_machine(
@@ -519,12 +594,13 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
             chain,
             img,
             rail,
-            varies,
             anchor,
             trig,
-            w8,
-            work,
+            other,
+            rho,
             passes,
+            W,
+            w8,
             out_x[i],
             out_y[i],
         )

@@ -16,6 +16,7 @@ import numpy as np
 import scipy
 
 from tolalloc.report import plots
+from tolalloc.report.review import BAND_YIELD, RANK_GAP, RANK_TOP, source_label
 from tolalloc.version import __version__
 
 if TYPE_CHECKING:
@@ -35,11 +36,35 @@ def svg(fig) -> str:
     """A figure as an inline ``<svg>`` element, the same bytes on every run."""
     buf = io.StringIO()
     with matplotlib.rc_context({"svg.hashsalt": "tolalloc", "svg.fonttype": "path"}):
+        _lay_out(fig)
         # No metadata block: it holds a date and Dublin Core URLs.
         no_metadata = dict.fromkeys(("Date", "Creator", "Format", "Type"))
         fig.savefig(buf, format="svg", metadata=no_metadata)
     text = buf.getvalue()
     return text[text.index("<svg") :]
+
+
+def _lay_out(fig) -> None:
+    """Run the figure's layout engine once and drop it, so that ``savefig`` draws once.
+
+    With an engine set, ``savefig`` draws the whole figure twice: a dry run, in
+    which the layout is solved, and the real one (a fifth of the figures' time).
+    Solved here with the renderer ``savefig`` would take (the SVG one: hence
+    ``savefig.format``), the positions are the same, and so are the bytes. The
+    figure keeps the solved positions.
+    """
+    from matplotlib.layout_engine import PlaceHolderLayoutEngine
+
+    engine = fig.get_layout_engine()
+    if engine is None or isinstance(engine, PlaceHolderLayoutEngine):
+        return
+    with matplotlib.rc_context({"savefig.format": "svg"}):
+        engine.execute(fig)
+    # None would mean the rc's engine when the rc sets one: say there is none.
+    with matplotlib.rc_context(
+        {"figure.autolayout": False, "figure.constrained_layout.use": False}
+    ):
+        fig.set_layout_engine(None)
 
 
 def fmt(value: object, digits: int = 4) -> str:
@@ -74,6 +99,8 @@ def context(review: Review, date: dt.date | None = None) -> dict:
         figures["sweep"] = svg(plots.plot_sweep(review.sweep, b, (b, alloc.cost)))
     if review.raw_simulation is not None:
         figures["raw_simulation"] = svg(review.raw_simulation.plot())
+    if review.band_yield is not None:
+        figures["band_yield"] = svg(band_yield_figure(review))
     return {
         "review": review,
         "study": study,
@@ -86,13 +113,84 @@ def context(review: Review, date: dt.date | None = None) -> dict:
         "ranking": ranking_rows(review),
         "disagreements": review.disagreements(),
         "mc_rows": [sim.direction(d) | {"direction": d} for d in "xy"],
-        "allocation_rows": alloc.to_pandas().to_dict(orient="records") if alloc is not None else [],
+        "allocation_rows": allocation_rows(review),
+        "changes": change_list(review),
+        "capped": capped_sources(alloc),
+        "has_parts": has_parts(study),
+        "parts": {n: part_of(study, n) for n in study.sources},
+        "band_yield_samples": min(review.samples, BAND_YIELD["samples"]),
+        "rank_gap": RANK_GAP,
+        "rank_top": RANK_TOP,
+        "cost_continuous": _finite(getattr(alloc, "cost_continuous", None)),
+        "cost_rounded": _finite(getattr(alloc, "cost_rounded", None)),
         "diff_rows": [] if review.diff is None else review.diff.to_dict(orient="records"),
         "current_cost": current_cost(study),
         "provenance": provenance(review, date),
         "calibration": calibration_summary(study, review.calibration),
         "buys": review.calibration_buys(),
     }
+
+
+def _finite(value):
+    """A number to show, or None (not given, or nan: not computed)."""
+    return float(value) if value is not None and np.isfinite(value) else None
+
+
+def part_of(study: Study, name: str) -> dict:
+    """What the drawings say of a source: ``description``, ``drawing``, ``note`` and
+    ``label`` (description and drawing in one line), each "" when the study gives none."""
+    tol = study.tolerances.get(name)
+    out = {k: getattr(tol, k, None) or "" for k in ("description", "drawing", "note")}
+    out["label"] = ", ".join(v for v in (out["description"], out["drawing"]) if v)
+    return out
+
+
+def has_parts(study: Study) -> bool:
+    """Whether any source is described or names its drawing (else no such column shows)."""
+    return any(part_of(study, n)["label"] or part_of(study, n)["note"] for n in study.tolerances)
+
+
+def capped_sources(alloc) -> list[str]:
+    """Sources the allocation set to their general-tolerance cap, when it says so."""
+    capped = getattr(alloc, "capped", None) or ()
+    return sorted(c if isinstance(c, str) else c[0] for c in capped)
+
+
+def allocation_rows(review: Review) -> list[dict]:
+    """The allocation table's rows, with each source's description and drawing."""
+    if review.allocation is None:
+        return []
+    capped = set(capped_sources(review.allocation))
+    rows = review.allocation.to_pandas().to_dict(orient="records")
+    return [r | part_of(review.study, r["name"]) | {"capped": r["name"] in capped} for r in rows]
+
+
+def change_list(review: Review) -> list[dict]:
+    """The allocation's band changes, grouped per drawing (those without one last).
+
+    Returns
+    -------
+    list of dict
+        ``drawing`` (``"no drawing given"`` for sources without one) and ``rows``:
+        the allocation table's rows whose band changes, in the study's source order.
+    """
+    groups: dict[str, list] = {}
+    for r in allocation_rows(review):
+        if r["change"] != "same":
+            groups.setdefault(r["drawing"], []).append(r)
+    order = sorted(groups, key=lambda d: (d == "", d))
+    return [{"drawing": d or "no drawing given", "rows": groups[d]} for d in order]
+
+
+def band_yield_figure(review: Review):
+    """Yield against band of the review's top sources, with each one's cost."""
+    study = review.study
+
+    def cost(name, band):
+        return float(study.cost_of(name).value(band))
+
+    labels = {n: source_label(study, n) for n in dict.fromkeys(review.band_yield.name)}
+    return plots.plot_band_yield(review.band_yield, study.budget.yield_target, cost, labels)
 
 
 def calibration_summary(study: Study, label: str) -> str:
@@ -175,22 +273,25 @@ def tolerance_rows(study: Study) -> list[dict]:
 
 def ranking_rows(review: Review) -> list[dict]:
     """Per source: Fig. 5 shares, first-order variance shares and Sobol ST per output."""
-    table = review.sensitivity.set_index(["direction", "name"])
+    t = review.sensitivity
+    fig5 = dict(zip(zip(t.direction, t.name, strict=True), t.share_pct.to_numpy(), strict=True))
     shares = review.first_order_shares()
-    sob = review.sobol.to_pandas().set_index(["output", "name"])
+    s = review.sobol.to_pandas()
+    # Plain dicts, not .loc: a DataFrame look-up costs tens of microseconds, and
+    # the table makes hundreds.
+    cols = (s.ST.to_numpy(), s.ST_conf.to_numpy(), s.ST_zero.to_numpy())
+    sob = dict(zip(zip(s.output, s.name, strict=True), zip(*cols, strict=True), strict=True))
     rows = []
     for i, name in enumerate(review.study.sources):
         if name not in review.study.tolerances or not review.study.tolerances[name].random:
             continue
         row = {"name": name}
         for d, direction in enumerate("xy"):
-            row[f"fig5_{direction}"] = table.loc[(direction, name), "share_pct"]
+            row[f"fig5_{direction}"] = fig5[(direction, name)]
             row[f"var_{direction}"] = 100 * shares[d, i]
         for out in ("x", "y", "combined"):
-            key = (out, name)
-            row[f"st_{out}"] = sob.loc[key, "ST"] if key in sob.index else None
-            row[f"st_{out}_conf"] = sob.loc[key, "ST_conf"] if key in sob.index else None
-            row[f"st_{out}_zero"] = bool(sob.loc[key, "ST_zero"]) if key in sob.index else False
+            st, conf, zero = sob.get((out, name), (None, None, False))
+            row[f"st_{out}"], row[f"st_{out}_conf"], row[f"st_{out}_zero"] = st, conf, bool(zero)
         rows.append(row)
     return sorted(rows, key=lambda r: -(r["st_combined"] or 0))
 

@@ -21,14 +21,17 @@ def _coarse_histogram(counts, top, bins=60):
     return out, lin
 
 
-def _plain_log_ticks(axis):
-    """Log-axis tick labels as plain numbers (0.5, 4, 20), not 4x10^0."""
-    from matplotlib.ticker import FuncFormatter, LogLocator
+def _plain_log_ticks(axis, minor: bool = True):
+    """Log-axis tick labels as plain numbers (0.5, 4, 20), not 4x10^0; ``minor=False``
+    drops the unlabelled minor ticks (each tick costs drawing time)."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullLocator
 
     plain = FuncFormatter(lambda v, _: f"{v:.3g}")
     axis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
     axis.set_major_formatter(plain)
     axis.set_minor_formatter(FuncFormatter(lambda v, _: ""))
+    if not minor:
+        axis.set_minor_locator(NullLocator())
 
 
 def _round_reference(value: float) -> float:
@@ -63,6 +66,9 @@ def plot_simulation(result) -> Figure:
 def _field_map(fig, ax, result, i, d):
     P = result.study.field_mm
     sc = ax.scatter(P[:, 0], P[:, 1], c=result.std_px[:, i], cmap="viridis", s=60, marker="s")
+    if np.ptp(P[:, 0]) == 0 or np.ptp(P[:, 1]) == 0:
+        # quiver scales arrows by the data's extent: a point or a line at the origin has none.
+        ax.update_datalim([P.min(axis=0) - 10.0, P.max(axis=0) + 10.0])
     mean = result.mean_px[:, i]
     if np.ptp(mean) > 0 or abs(mean).max() > 0:
         arrows = ax.quiver(
@@ -181,23 +187,80 @@ def plot_bands(df) -> Figure:
     return fig
 
 
-def plot_band_yield(df, yield_target=None) -> Figure:
-    """Yield against each source's band (as a factor of the drawing's), one line a source."""
-    fig = Figure(figsize=(6.5, 3.8), layout="constrained")
-    ax = fig.subplots()
-    for name, part in df.groupby("name", sort=False):
-        current = part.band.iloc[0] / part.factor.iloc[0]
-        unit = part.unit.iloc[0]
-        ax.plot(
-            part.factor, 100 * part["yield"], "o-", ms=4, label=f"{name} (+-{current:g} {unit})"
-        )
-        ax.fill_between(part.factor, 100 * part.yield_low, 100 * part.yield_high, alpha=0.15, lw=0)
-    if yield_target is not None:
-        ax.axhline(100 * yield_target, color="crimson", lw=1.2, label="target")
-    ax.axvline(1.0, color="k", lw=0.8, ls=":")
-    ax.set_xscale("log")
-    _plain_log_ticks(ax.xaxis)
-    ax.set_xlabel("band / drawing's band (others as drawn)")
-    ax.set_ylabel("yield [%]")
-    ax.legend(frameon=False, fontsize=8)
+def plot_band_yield(
+    df: pd.DataFrame, yield_target: float | None = None, cost=None, labels: dict | None = None
+) -> Figure:
+    """Yield against band, one panel per source, the band in drawing units.
+
+    Parameters
+    ----------
+    df : DataFrame
+        As :func:`~tolalloc.analysis.band_yield.yield_against_band` returns it:
+        ``name``, ``factor``, ``band`` (half-band, drawing units), ``unit``,
+        ``yield``, ``yield_low``, ``yield_high``.
+    yield_target : float, optional
+        The study's yield target (a fraction), drawn as a line.
+    cost : callable, optional
+        ``cost(name, half_band)``: that source's cost at each half-band, study
+        cost units; drawn on a second (log) axis when given.
+    labels : dict, optional
+        Source name to the title its panel shows (default the name).
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+        Up to two columns of panels: yield [%] (left axis) and cost (right axis)
+        against the half-band on a log axis, the drawing's band dotted.
+    """
+    names = list(dict.fromkeys(df.name))
+    cols = min(2, len(names))
+    rows = -(-len(names) // cols)
+    height = 2.15 * rows + 0.5
+    fig = Figure(figsize=(8.5, height))
+    # Fixed margins, not a layout engine: solving the layout of 2 x 4 log axes took
+    # twice the time of drawing them (the review's time is budgeted).
+    fig.subplots_adjust(
+        left=0.08, right=0.91, top=1 - 0.3 / height, bottom=0.75 / height, wspace=0.5, hspace=0.75
+    )
+    axes = fig.subplots(rows, cols, squeeze=False).ravel()
+    for ax, name in zip(axes, names, strict=False):
+        handles = _band_yield_panel(ax, df[df.name == name], yield_target, cost)
+        ax.set_title((labels or {}).get(name, name), fontsize=9)
+    for ax in axes[len(names) :]:
+        ax.set_visible(False)
+    fig.legend(handles=handles, loc="lower center", ncols=len(handles), frameon=False, fontsize=8)
     return fig
+
+
+def _band_yield_panel(ax, part, yield_target, cost) -> list:
+    """One source's panel; returns the legend's handles."""
+    from matplotlib.lines import Line2D
+    from matplotlib.patches import Patch
+
+    name, unit = part.name.iloc[0], part.unit.iloc[0]
+    drawn = float(part.band.iloc[0] / part.factor.iloc[0])
+    ax.plot(part.band, 100 * part["yield"], "o-", ms=4, color="C0")
+    ax.fill_between(part.band, 100 * part.yield_low, 100 * part.yield_high, alpha=0.25, lw=0)
+    handles = [
+        Line2D([], [], color="C0", marker="o", ms=4, label="yield"),
+        Patch(color="C0", alpha=0.25, label="95 % interval"),
+    ]
+    if yield_target is not None:
+        ax.axhline(100 * yield_target, color="crimson", lw=1.2)
+        handles.append(Line2D([], [], color="crimson", label="target"))
+    ax.axvline(drawn, color="k", lw=0.8, ls=":")
+    handles.append(Line2D([], [], color="k", lw=0.8, ls=":", label="band as drawn"))
+    ax.set_xscale("log")
+    _plain_log_ticks(ax.xaxis, minor=False)
+    ax.set_xlabel(f"half-band of {name} [{unit}]", fontsize=9)
+    ax.set_ylabel("yield [%]", color="C0", fontsize=9)
+    if cost is not None:
+        twin = ax.twinx()
+        twin.plot(part.band, [cost(name, b) for b in part.band], "s--", ms=3, color="C1")
+        twin.set_yscale("log")
+        _plain_log_ticks(twin.yaxis, minor=False)
+        twin.set_ylabel("cost [study cost units]", color="C1", fontsize=9)
+        handles.append(
+            Line2D([], [], color="C1", marker="s", ms=3, ls="--", label="its cost (right axis)")
+        )
+    return handles

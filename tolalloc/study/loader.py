@@ -29,8 +29,13 @@ from tolalloc.study.calibration import Calibration, parse_calibration
 from tolalloc.study.costs import CostModel
 from tolalloc.study.reader import Reader
 from tolalloc.study.steps import SERIES
-from tolalloc.study.tolerances import Tolerance, parse_cost_defaults, parse_tolerances
-from tolalloc.study.types import StudyWarning
+from tolalloc.study.tolerances import (
+    Tolerance,
+    parse_cost_defaults,
+    parse_notes,
+    parse_tolerances,
+)
+from tolalloc.study.types import NOTE_KEYS, StudyWarning
 from tolalloc.study.units import source_kind
 
 _TOP = (
@@ -107,11 +112,16 @@ class AllocationSettings:
     samples : int
         Monte Carlo machines per verification run.
     step_linear, step_angular : float
-        Drawing steps the bands are rounded down to (drawing units).
+        Drawing steps the bands are rounded to (drawing units).
     series : str or None
-        Round down to a preferred-number series instead (R5, R10, R20).
-    loosest_factor : float
-        Default ``max`` of a band: this many times its current half-width.
+        Round to a preferred-number series instead (R5, R10, R20).
+    general_linear, general_angular : float
+        The general tolerance of each kind (drawing units): the loosest band the
+        allocation proposes for a source without its own ``max``, and the band of a
+        source with no sensitivity. Default :data:`GENERAL` in the study's units.
+    loosest_factor : float or None
+        Optional second cap: no band looser than this many times its current
+        half-width (it makes the cap depend on the revision; unset by default).
     """
 
     enabled: bool = False
@@ -121,11 +131,23 @@ class AllocationSettings:
     step_linear: float = 1.0
     step_angular: float = 1.0
     series: str | None = None
-    loosest_factor: float = 10.0
+    general_linear: float = 100.0
+    general_angular: float = 300.0
+    loosest_factor: float | None = None
 
     def step(self, kind: str) -> float:
         """The drawing step of a ``"linear"`` or ``"angular"`` band (drawing units)."""
         return self.step_linear if kind == "linear" else self.step_angular
+
+    def general(self, kind: str) -> float:
+        """The general tolerance of a ``"linear"`` or ``"angular"`` band (drawing units)."""
+        return self.general_linear if kind == "linear" else self.general_angular
+
+
+#: Default general tolerances: +-100 um (ISO 2768-1 class f holds +-100 um from 6 to 30 mm
+#: and +-150 um from 30 to 120 mm) and +-300 arcsec (+-5', ISO 2768-1's angular tolerance for
+#: legs over 400 mm; ISO 2768-2 class H perpendicularity, 0.2 mm over 100 mm, is 412 arcsec).
+GENERAL = {"linear": (100.0, "um"), "angular": (300.0, "arcsec")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -334,7 +356,7 @@ def load_study(path: str | os.PathLike) -> Study:
         camera=_parse_camera(r, doc),
         field_mm=_parse_field(r, doc),
         units=_parse_units(r, doc),
-        tolerances=parse_tolerances(r, doc, chain.sources, chain.rail_joint),
+        tolerances=parse_tolerances(r, doc, chain.sources, chain.rail_joint, _joint_notes(r, doc)),
         budget=_parse_budget(r, doc),
         allocation=_parse_allocation(r, doc),
         costs=parse_cost_defaults(r, doc),
@@ -377,14 +399,78 @@ def _parse_allocation(r: Reader, doc) -> AllocationSettings:
         step_linear=r.number(t, "step_linear", w, d.step_linear, "positive"),
         step_angular=r.number(t, "step_angular", w, d.step_angular, "positive"),
         series=r.string(t, "series", w, None, SERIES) if "series" in t else None,
-        loosest_factor=r.number(t, "loosest_factor", w, d.loosest_factor, "positive"),
+        general_linear=_general(r, t, doc, "linear"),
+        general_angular=_general(r, t, doc, "angular"),
+        loosest_factor=(
+            r.number(t, "loosest_factor", w, check="positive") if "loosest_factor" in t else None
+        ),
     )
+
+
+def _general(r: Reader, t: dict, doc, kind: str) -> float:
+    """``[allocation] general_<kind>`` in drawing units, default :data:`GENERAL` converted
+    to the study's units (``[units]`` is checked before ``[allocation]``)."""
+    key = f"general_{kind}"
+    if key in t:
+        return r.number(t, key, "[allocation]", check="positive")
+    value, unit = GENERAL[kind]
+    units = doc.get("units", {})
+    drawing = units.get(kind, u.DEFAULT_UNITS[kind]) if isinstance(units, dict) else unit
+    return value * u.factor(unit, kind) / u.factor(drawing, kind)
 
 
 def _parse_record(r: Reader, doc) -> dict:
     t = r.table(doc, "revision", "[revision]", {})
     r.keys(t, REVISION_KEYS, "[revision]")
+    sha = t.get("parent_sha256")
+    if sha is not None and not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha)):
+        r.fail("[revision] parent_sha256", f"expected 64 hex digits (SHA-256), got {sha!r}")
     return dict(t)
+
+
+def check_parent(study: Study, warn: bool = True) -> tuple[str, str | None]:
+    """Whether a revision's parent file is still the file it was made from.
+
+    Parameters
+    ----------
+    study : Study
+        A revision (its ``[study] parent`` and ``[revision] parent_sha256``).
+    warn : bool
+        Also warn (:class:`StudyWarning`) when the parent is missing or changed.
+
+    Returns
+    -------
+    (str, str or None)
+        The state and, for ``"changed"`` and ``"missing"``, a one-line message:
+        ``"none"`` (no parent named), ``"unrecorded"`` (no hash recorded: a
+        hand-written revision, nothing to check), ``"same"`` (the parent's
+        SHA-256 is the one recorded), ``"changed"`` (the parent was edited after
+        the revision was made: differences from it now include those edits) or
+        ``"missing"`` (the parent cannot be read).
+    """
+    if study.parent is None:
+        return "none", None
+    path, recorded = study.parent_path, study.record.get("parent_sha256")
+    try:
+        now = hashlib.sha256(path.read_bytes()).hexdigest()
+    except OSError as exc:
+        state = "missing"
+        message = (
+            f"{study.path}: parent {study.parent!r} cannot be read ({exc.strerror}): "
+            f"revision {study.revision} cannot be compared with it"
+        )
+    else:
+        if recorded is None or now == recorded:
+            return ("unrecorded" if recorded is None else "same"), None
+        state = "changed"
+        message = (
+            f"{study.path}: parent {study.parent!r} was edited after revision "
+            f"{study.revision} was made from it (SHA-256 {now[:12]}... now, {recorded[:12]}... "
+            "recorded): differences from it include those edits, not only this revision's"
+        )
+    if warn:
+        warnings.warn(message, StudyWarning, stacklevel=2)
+    return state, message
 
 
 def _parse_units(r: Reader, doc):
@@ -410,6 +496,12 @@ def _parse_camera(r: Reader, doc):
 
 def _parse_field(r: Reader, doc):
     t = r.table(doc, "field", "[field]")
+    grid = [k for k in t if k in ("x_mm", "y_mm", "nx", "ny")]
+    if "points" in t and grid:
+        r.fail(
+            "[field]",
+            f"has both a grid ({', '.join(grid)}) and a list of points; give one or the other",
+        )
     if "points" in t:
         r.keys(t, ("points",), "[field]")
         pts = t["points"]
@@ -452,7 +544,8 @@ def _parse_budget(r: Reader, doc):
 def _parse_joint(r: Reader, t, where):
     if not isinstance(t, dict):
         r.fail(where, f"expected a table, got {t!r}")
-    r.keys(t, ("name", "type", "offset_mm", "travel_mm"), where)
+    r.keys(t, ("name", "type", "offset_mm", "travel_mm") + NOTE_KEYS, where)
+    parse_notes(r, t, where)
     name = r.string(t, "name", where)
     if not re.fullmatch(r"[A-Za-z0-9]+", name):
         r.fail(f"{where} name", f"expected letters and digits only, got {name!r}")
@@ -466,6 +559,15 @@ def _parse_joint(r: Reader, t, where):
     if not lo < hi:
         r.fail(f"{where} travel_mm", f"expected [low, high] with low < high, got [{lo}, {hi}]")
     return Joint(name, offset, prismatic=True, travel_mm=(lo, hi))
+
+
+def _joint_notes(r: Reader, doc) -> dict[str, dict]:
+    """Each joint's notes by joint name, in chain order (the chain is already valid)."""
+    notes = {}
+    for branch in ("object", "camera"):
+        for i, t in enumerate(doc["chain"][branch]):
+            notes[t["name"]] = parse_notes(r, t, f"[[chain.{branch}]] #{i + 1}")
+    return notes
 
 
 def _parse_chain(r: Reader, doc):

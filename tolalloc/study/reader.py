@@ -3,6 +3,7 @@ file, the key and what was expected."""
 
 from __future__ import annotations
 
+import difflib
 import math
 
 from tolalloc.errors import StudyError
@@ -20,6 +21,28 @@ def describe(value) -> str:
     return repr(value)
 
 
+def did_you_mean(word: str, choices) -> str:
+    """``" (did you mean 'x'?)"`` for the closest of ``choices``, or ``""`` if none is close.
+
+    Parameters
+    ----------
+    word : str
+        What the file says.
+    choices : iterable of str
+        What it may say.
+
+    Returns
+    -------
+    str
+        Ready to append to a message.
+    """
+    choices = [str(c) for c in choices]
+    # A slip of case ("delta12X") beats any other near miss.
+    close = [c for c in choices if c.lower() == word.lower()]
+    close = close or difflib.get_close_matches(word, choices, n=1, cutoff=0.6)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
 class Reader:
     """Reads values out of nested dicts on behalf of one file."""
 
@@ -33,7 +56,8 @@ class Reader:
     def keys(self, table: dict, allowed, where: str):
         unknown = sorted(set(table) - set(allowed))
         if unknown:
-            self.fail(where, f"unknown key {unknown[0]!r}; expected one of {sorted(allowed)}")
+            hint = did_you_mean(unknown[0], allowed)
+            self.fail(where, f"unknown key {unknown[0]!r}{hint}; expected one of {sorted(allowed)}")
 
     def table(self, parent: dict, key: str, where: str, default=_MISSING) -> dict:
         value = parent.get(key, default)

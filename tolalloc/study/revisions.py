@@ -1,19 +1,25 @@
 """Drawing revisions: a study written back with new bands, and the difference
-between two revisions. The new file keeps the parent's comments and layout."""
+between two revisions. The new file keeps the parent's comments and layout, takes
+the next revision letter that no sibling uses (two children of B are C and D),
+and records its parent's SHA-256, which the diff and the review check."""
 
 from __future__ import annotations
 
 import datetime as dt
 import os
 import re
+import tomllib
 from pathlib import Path
 
 import pandas as pd
 import tomlkit
 
-from tolalloc.files import write_atomic
+from tolalloc.errors import ParameterError
+from tolalloc.files import check_output_path, write_atomic
+from tolalloc.study import units as u
 from tolalloc.study.loader import REVISION_KEYS
 from tolalloc.study.steps import decimals
+from tolalloc.study.units import source_kind
 from tolalloc.version import __version__
 
 
@@ -35,13 +41,98 @@ def next_revision(rev: str) -> str:
     return f"{rev}.1"
 
 
-def revision_text(result, out: Path) -> str:
-    """The next revision of ``result.parent`` with the allocated bands, as TOML text."""
+#: A study name's revision suffix: ``line_scan_paper_revC`` is revision C of ``line_scan_paper``.
+_REV_SUFFIX = re.compile(r"_rev[A-Za-z0-9.]+$")
+
+
+def base_name(name: str) -> str:
+    """A study's name without its revision suffix (``paper_revC`` -> ``paper``)."""
+    return _REV_SUFFIX.sub("", name)
+
+
+def revision_target(parent, out) -> tuple[Path, str]:
+    """Where the next revision of ``parent`` is written, and its revision name.
+
+    Cheap (it reads study headers, computes nothing), so callers check it before
+    a long allocation; :func:`write_revision` chooses again when it writes, so a
+    sibling written meanwhile is not duplicated.
+
+    Parameters
+    ----------
+    parent : Study
+        The study allocated.
+    out : str or path-like
+        The revision's file, or a folder written with a trailing ``/`` (it need
+        not exist): the file is then ``<base>_rev<R>.toml`` in it.
+
+    Returns
+    -------
+    (Path, str)
+        The file and the revision ``R``: the first of ``next_revision(parent.revision)``,
+        its successors, ... that no study of the same base name in the output folder
+        or the parent's folder uses (nor, for a folder, a file of that name), so two
+        children of one parent get different names (C, then D).
+
+    Raises
+    ------
+    ParameterError
+        ``out`` names an existing file (a revision is never overwritten), or an
+        existing folder without the trailing ``/`` (a slip is not taken as a folder).
+    """
+    folder_given = os.fspath(out).endswith(("/", os.sep))
+    out = Path(out)
+    if not folder_given:
+        if _is_dir(out):
+            raise ParameterError(
+                "out",
+                f"{str(out)!r} is a folder; give a file name, or {str(out) + '/'!r} to "
+                "write <name>_rev<R>.toml in it",
+            )
+        check_output_path(out, overwrite=False, parameter="out")  # before reading siblings
+    folder = out if folder_given else out.parent
+    base = base_name(parent.name)
+    try:
+        taken = {parent.revision} | _revisions_of(base, {folder, parent.path.parent})
+        rev = next_revision(parent.revision)
+        while rev in taken or (folder_given and (folder / f"{base}_rev{rev}.toml").exists()):
+            rev = next_revision(rev)
+    except OSError as exc:
+        raise ParameterError("out", f"cannot use {str(out)!r}: {exc.strerror}") from None
+    path = folder / f"{base}_rev{rev}.toml" if folder_given else out
+    return check_output_path(path, overwrite=False, parameter="out"), rev
+
+
+def _is_dir(path: Path) -> bool:
+    try:
+        return path.is_dir()
+    except OSError:  # a name too long, say: check_output_path says so
+        return False
+
+
+def _revisions_of(base: str, folders) -> set[str]:
+    """The revisions used by the studies named ``base`` (or ``base_rev...``) in ``folders``."""
+    taken = set()
+    for folder in folders:
+        for path in sorted(folder.glob("*.toml")) if _is_dir(folder) else ():
+            try:
+                meta = tomllib.loads(path.read_text(encoding="utf-8")).get("study", {})
+            except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
+                continue  # not a study: it takes no name
+            if isinstance(meta, dict) and base_name(str(meta.get("name", ""))) == base:
+                taken.add(str(meta.get("revision", "A")))
+    return taken
+
+
+def revision_text(result, out: Path, revision: str | None = None) -> str:
+    """The next revision of ``result.parent`` with the allocated bands, as TOML text.
+
+    ``revision`` names it (default ``next_revision`` of the parent's; see
+    :func:`revision_target` for a name no sibling has).
+    """
     parent = result.parent
     doc = tomlkit.parse(parent.path.read_text())
-    rev = next_revision(parent.revision)
-    base = re.sub(r"_rev[A-Za-z0-9.]+$", "", parent.name)
-    doc["study"]["name"] = f"{base}_rev{rev}"
+    rev = next_revision(parent.revision) if revision is None else revision
+    doc["study"]["name"] = f"{base_name(parent.name)}_rev{rev}"
     doc["study"]["revision"] = rev
     doc["study"]["parent"] = os.path.relpath(parent.path.resolve(), out.resolve().parent)
     doc["budget"]["x_px"], doc["budget"]["y_px"] = result.budget_px
@@ -108,54 +199,180 @@ def _record(result, parent):
 
 
 def write_revision(result, out) -> Path:
-    """Write the next revision to ``out``; an existing file is never overwritten."""
-    out = Path(out)
-    return write_atomic(out, revision_text(result, out), overwrite=False)
+    """Write the next revision of ``result.parent``; an existing file is never overwritten.
+
+    Parameters
+    ----------
+    result : AllocationResult
+        The allocation (its ``parent`` is the study allocated).
+    out : str or path-like
+        The file, or a folder ending in ``/`` to write ``<base>_rev<R>.toml`` in
+        (:func:`revision_target`).
+
+    Returns
+    -------
+    Path
+        The file written.
+    """
+    path, rev = revision_target(result.parent, out)
+    return write_atomic(path, revision_text(result, path, rev), overwrite=False)
 
 
-def diff(a, b) -> pd.DataFrame:
+#: What :func:`diff` compares of a source besides its half-width: attribute and label.
+#: Values in drawing units are compared in the new study's units.
+COMPARED = (
+    ("centre", "centre"),
+    ("distribution", "distribution"),
+    ("coverage", "coverage"),
+    ("shift", "shift"),
+    ("profile", "profile"),
+    ("locked", "lock"),
+    ("min_band", "min"),
+    ("max_band", "max"),
+)
+_IN_UNITS = ("centre", "shift", "min_band", "max_band")
+#: The values of :func:`diff`'s ``change``, in the order its counts are given.
+CHANGES = ("added", "removed", "tighter", "looser", "changed", "same")
+
+
+def diff(a, b, check: bool = True) -> pd.DataFrame:
     """Source by source, what changed from study ``a`` to study ``b``.
+
+    Every source that has a tolerance in either study, or is a source of only one
+    of the two chains (two different machines), is listed: in ``b``'s chain order,
+    then ``a``'s sources that ``b`` lacks.
+
+    Parameters
+    ----------
+    a, b : Study
+        The earlier and the later revision (or any two studies).
+    check : bool
+        When ``b``'s parent is ``a``'s file, check the SHA-256 ``b`` recorded of it
+        (:func:`~tolalloc.study.loader.check_parent`, which warns when it changed).
 
     Returns
     -------
     DataFrame
-        ``name``, ``unit``, ``old_band``, ``new_band`` (half-widths, drawing units;
-        None where a revision has no band), ``change``, ``old_cost``, ``new_cost``,
-        ``cost_change``; ``attrs`` holds the totals.
+        One row per source: ``name``, ``unit`` (``b``'s, else ``a``'s), ``old_band``,
+        ``new_band`` (half-widths in that unit; None where a study has no band),
+        ``change`` (``added``, ``removed``, ``tighter``, ``looser``, ``changed``: the
+        band is the same but something else differs, or ``same``), ``details``
+        (what else changed, ``"centre 0 -> 1.5; lock false -> true"``; "" when
+        nothing), ``old_cost``, ``new_cost``, ``cost_change`` (each study's cost
+        unit; a side without a band costs 0, so no value is ever NaN). ``attrs``:
+        ``old``, ``new``, ``old_revision``, ``new_revision``, ``old_cost``,
+        ``new_cost`` (:meth:`Study.cost`), ``counts`` (rows per change, in the order of
+        :data:`CHANGES`, only those that occur) and
+        ``parent_check`` (the warning, or None).
     """
-    rows = []
-    for name in [s for s in b.sources if s in a.tolerances or s in b.tolerances]:
-        old, new = _band(a, name), _band(b, name)
-        old_cost = None if old is None else float(a.cost_of(name).value(old))
-        new_cost = None if new is None else float(b.cost_of(name).value(new))
-        rows.append(
-            {
-                "name": name,
-                "unit": b.drawing_units(name),
-                "old_band": old,
-                "new_band": new,
-                "change": _change(old, new),
-                "old_cost": old_cost,
-                "new_cost": new_cost,
-                "cost_change": None
-                if old_cost is None or new_cost is None
-                else new_cost - old_cost,
-            }
-        )
-    df = pd.DataFrame(rows)
-    # A source only one side has costs nothing on the other (pandas holds its None as NaN).
-    costs = {c: float(df[c].sum(skipna=True)) for c in ("old_cost", "new_cost")}
+    names = list(b.sources) + [s for s in a.sources if s not in b.sources]
+    rows = [_row(a, b, n) for n in names]
+    rows = [r for r in rows if r is not None]
+    columns = ["name", "unit", "old_band", "new_band", "change", "details"]
+    columns += ["old_cost", "new_cost", "cost_change"]
+    df = pd.DataFrame(rows, columns=columns)
+    for c in ("old_band", "new_band"):  # None stays None (pandas would make it NaN)
+        df[c] = pd.Series([r[c] for r in rows], dtype=object, index=df.index)
+    message = None
+    if check and b.parent_path is not None and _same_file(b.parent_path, a.path):
+        from tolalloc.study.loader import check_parent
+
+        message = check_parent(b)[1]
     df.attrs = {
         "old": str(a.path),
         "new": str(b.path),
         "old_revision": a.revision,
         "new_revision": b.revision,
-    } | costs
+        "old_cost": a.cost(),
+        "new_cost": b.cost(),
+        "counts": {k: int((df.change == k).sum()) for k in CHANGES if (df.change == k).any()},
+        "parent_check": message,
+    }
     return df
 
 
-def _band(study, name):
-    tol = study.tolerances.get(name)
+def _same_file(p, q) -> bool:
+    try:
+        return Path(p).resolve() == Path(q).resolve()
+    except OSError:
+        return False
+
+
+def _row(a, b, name):
+    """One source's row of :func:`diff`, or None when neither study gives it a band or value."""
+    in_a, in_b = name in a.sources, name in b.sources
+    ta = a.tolerances.get(name) if in_a else None
+    tb = b.tolerances.get(name) if in_b else None
+    if ta is None and tb is None and in_a and in_b:
+        return None  # exactly zero in both
+    unit = b.drawing_units(name) if in_b else a.drawing_units(name)
+    # a's numbers in b's unit, when the two drawings use different units
+    k = u.factor(a.drawing_units(name), source_kind(name)) / u.factor(unit, source_kind(name))
+    old, new = _band(ta), _band(tb)
+    old_cost = 0.0 if old is None else float(a.cost_of(name).value(old))
+    new_cost = 0.0 if new is None else float(b.cost_of(name).value(new))
+    old = None if old is None else old * k
+    if not in_a or not in_b:
+        change = "added" if not in_a else "removed"
+        details = ["not a source of the " + ("old" if not in_a else "new") + " machine"]
+    else:
+        details = [] if ta is None or tb is None else _details(a, b, name, ta, tb, k)
+        if a.drawing_units(name) != unit:
+            details.append(f"unit {a.drawing_units(name)} -> {unit}")
+        change = _change(old, new)
+        if change == "same" and details:
+            change = "changed"
+    return {
+        "name": name,
+        "unit": unit,
+        "old_band": old,
+        "new_band": new,
+        "change": change,
+        "details": "; ".join(details),
+        "old_cost": old_cost,
+        "new_cost": new_cost,
+        "cost_change": new_cost - old_cost,
+    }
+
+
+def _details(a, b, name, ta, tb, k):
+    """What differs between two tolerances of a source besides the half-width."""
+    out = []
+    for attr, label in COMPARED:
+        x, y = getattr(ta, attr), getattr(tb, attr)
+        if attr in _IN_UNITS and x is not None:
+            x = x * k
+        if not _equal(x, y):
+            out.append(f"{label} {_text(x)} -> {_text(y)}")
+    ca, cb = a.cost_of(name), b.cost_of(name)
+    if ca != cb:
+        out.append(f"cost {_cost_text(ca)} -> {_cost_text(cb)}")
+    return out
+
+
+def _equal(x, y) -> bool:
+    if isinstance(x, float) and isinstance(y, float):
+        return abs(x - y) <= 1e-12 * max(abs(x), abs(y), 1.0)
+    return x == y
+
+
+def _text(v) -> str:
+    if v is None:
+        return "none"
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    return f"{v:g}" if isinstance(v, float | int) else str(v)
+
+
+def _cost_text(c) -> str:
+    """A cost model as it would be written, only its parameters that matter."""
+    keys = {"reciprocal": "AB", "spotts": "AB", "sutherland": "ABk", "exponential": "ABm"}
+    args = ", ".join(f"{key} = {getattr(c, key):g}" for key in keys[c.model])
+    weight = f", weight = {c.weight:g}" if c.weight != 1.0 else ""
+    return f"{c.model}({args}{weight})"
+
+
+def _band(tol):
     return tol.half_width if tol is not None and tol.random else None
 
 

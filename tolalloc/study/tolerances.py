@@ -28,11 +28,18 @@ a settled drawing), bound it with ``min`` and ``max`` (half-widths, drawing
 units: the tightest the process holds, the loosest worth having) and give its
 own ``cost = { model = "spotts", B = 40 }`` (see :mod:`tolalloc.study.costs`).
 
+Any entry, and any joint of the chain, may say what it is for the reviewer
+(:data:`~tolalloc.study.types.NOTE_KEYS`); a source takes its joint's text for the
+keys it does not set::
+
+    eps56x = { band = 30, description = "flatness of the mounting face", drawing = "LS-2041" }
+
 A source the table does not name is exactly zero.
 """
 
 from __future__ import annotations
 
+import re
 import warnings
 from dataclasses import replace
 from pathlib import Path
@@ -42,21 +49,34 @@ import numpy as np
 from tolalloc.errors import TolallocError
 from tolalloc.study.costs import CostModel, parse_cost
 from tolalloc.study.csvio import read_rail_table
-from tolalloc.study.reader import Reader
-from tolalloc.study.types import DEFAULTS, DISTRIBUTIONS, PROFILES, StudyWarning, Tolerance
+from tolalloc.study.reader import Reader, did_you_mean
+from tolalloc.study.types import (
+    DEFAULTS,
+    DISTRIBUTIONS,
+    NOTE_KEYS,
+    PROFILES,
+    StudyWarning,
+    Tolerance,
+)
 from tolalloc.study.units import source_kind
 
 __all__ = [
     "DEFAULTS",
     "DISTRIBUTIONS",
+    "NOTE_KEYS",
     "PROFILES",
     "Tolerance",
     "parse_cost_defaults",
     "parse_tolerance",
+    "parse_notes",
     "parse_tolerances",
+    "unknown_source",
 ]
 _KEYS = ("band", "value", "distribution", "coverage", "shift", "shift_fraction")
-_ALLOCATION_KEYS = ("lock", "min", "max", "cost")
+# Notes are taken out of an entry before its band is read; listed with every
+# kind of entry so that an unknown key's message names them.
+_ALLOCATION_KEYS = ("lock", "min", "max", "cost") + NOTE_KEYS
+_SOURCE = re.compile(r"(delta|eps)(.+)([xyz])")
 _PROFILE_KEYS = {"polynomial": ("degree",), "periodic": ("period_mm",), "table": ("table",)}
 
 
@@ -76,12 +96,26 @@ def _band(r: Reader, value, loc):
     return -t, t
 
 
-def parse_tolerance(r: Reader, name: str, entry, defaults: dict, rail=None) -> Tolerance:
-    """One ``[tolerances]`` entry; ``rail`` is the rail joint if ``name`` is its source."""
+def parse_notes(r: Reader, table: dict, where: str) -> dict[str, str]:
+    """The :data:`~tolalloc.study.types.NOTE_KEYS` a table sets (each a string)."""
+    return {k: r.string(table, k, where) for k in NOTE_KEYS if k in table}
+
+
+def parse_tolerance(
+    r: Reader, name: str, entry, defaults: dict, rail=None, inherited=None
+) -> Tolerance:
+    """One ``[tolerances]`` entry; ``rail`` is the rail joint if ``name`` is its source.
+
+    ``inherited`` holds the notes of the source's joint, for the keys the entry
+    does not set.
+    """
     if not isinstance(entry, dict):
         entry = {"band": entry}
+    notes = (inherited or {}) | parse_notes(r, entry, f"[tolerances] {name}")
+    entry = {k: v for k, v in entry.items() if k not in NOTE_KEYS}
     alloc = {k: entry[k] for k in _ALLOCATION_KEYS if k in entry}
     tol = _parse_band(r, name, {k: v for k, v in entry.items() if k not in alloc}, defaults, rail)
+    tol = replace(tol, **notes)
     if not alloc:
         return tol
     if not tol.random:
@@ -188,11 +222,14 @@ def _read_table(r: Reader, entry, loc, rail) -> np.ndarray:
         r.fail(f"{loc}.table ({path})", f"{column}{exc.detail}")
 
 
-def parse_tolerances(r: Reader, doc: dict, sources, rail=None) -> dict[str, Tolerance]:
+def parse_tolerances(r: Reader, doc: dict, sources, rail=None, joints=None) -> dict[str, Tolerance]:
     """Tolerances by source name, validated against the chain's ``sources``.
 
-    ``rail`` is the prismatic joint, whose sources may take profiles.
+    ``rail`` is the prismatic joint, whose sources may take profiles; ``joints``
+    maps each joint's name, in chain order, to its notes (which its sources
+    inherit).
     """
+    joints = joints or {}
     defaults_table = r.table(doc, "defaults", "[defaults]", {})
     r.keys(defaults_table, DEFAULTS, "[defaults]")
     defaults = {
@@ -209,13 +246,38 @@ def parse_tolerances(r: Reader, doc: dict, sources, rail=None) -> dict[str, Tole
     out = {}
     for name, entry in table.items():
         if name not in known:
-            r.fail(
-                f"[tolerances] {name}",
-                f"unknown source; the chain's sources are {_sample(sources)}",
-            )
+            r.fail(f"[tolerances] {name}", unknown_source(name, sources, joints))
         on_rail = rail is not None and name in rail.sources
-        out[name] = parse_tolerance(r, name, entry, defaults, rail if on_rail else None)
+        joint = joints.get(_SOURCE.fullmatch(name).group(2), {})
+        out[name] = parse_tolerance(r, name, entry, defaults, rail if on_rail else None, joint)
     return out
+
+
+def unknown_source(name: str, sources, joints=()) -> str:
+    """Why ``name`` is no source: the closest source, the chain's joints and its sources.
+
+    Parameters
+    ----------
+    name : str
+        The name the file gives.
+    sources : list of str
+        The chain's sources, in model order.
+    joints : iterable of str
+        The chain's joint names, in order (may be empty).
+
+    Returns
+    -------
+    str
+        One line, for a message naming the file and the key.
+    """
+    text = f"unknown source {name!r}{did_you_mean(name, sources)}"
+    joints = list(joints)
+    if not joints:
+        return f"{text}; the chain's sources are {_sample(sources)}"
+    return (
+        f"{text}; a source is delta or eps, a joint's name and x, y or z, and the chain's "
+        f"joints are {', '.join(joints)}"
+    )
 
 
 def parse_cost_defaults(r: Reader, doc: dict) -> dict[str, CostModel]:

@@ -25,6 +25,9 @@ from tolalloc.study.units import source_kind
 DISTRIBUTIONS = ("normal", "uniform", "triangular", "truncnormal")
 PROFILES = ("constant", "polynomial", "periodic", "table")
 DEFAULTS = {"distribution": "normal", "coverage": 3.0}
+#: Free-text keys a tolerance entry or a joint may carry, naming the part and its
+#: drawing for the reviewer; a source takes its joint's for those it does not set.
+NOTE_KEYS = ("description", "drawing", "note")
 
 
 class StudyWarning(UserWarning):
@@ -63,6 +66,10 @@ class Tolerance:
         Allocation bounds on the half-width, drawing units.
     cost : CostModel or None
         This source's own cost model (None: the study's default for its kind).
+    description, drawing, note : str or None
+        Free text for the reviewer: what the feature is ("flatness of the
+        camera bracket's mounting face"), the drawing it is dimensioned on
+        ("LS-2041") and any remark; each one the source's own or else its joint's.
     """
 
     name: str
@@ -80,11 +87,19 @@ class Tolerance:
     min_band: float | None = None
     max_band: float | None = None
     cost: CostModel | None = None
+    description: str | None = None
+    drawing: str | None = None
+    note: str | None = None
 
     @property
     def kind(self) -> str:
         """``"linear"`` or ``"angular"`` (see :func:`tolalloc.study.units.source_kind`)."""
         return source_kind(self.name)
+
+    @property
+    def notes(self) -> dict[str, str]:
+        """The free-text keys that are set, in :data:`NOTE_KEYS` order."""
+        return {k: getattr(self, k) for k in NOTE_KEYS if getattr(self, k) is not None}
 
     @property
     def random(self) -> bool:
