@@ -246,3 +246,30 @@ def test_a_calibrated_study_gets_no_band_yield_figure(tmp_path):
     assert review.band_yield is None and "band yield" not in review.timing
     assert "fig-band-yield" not in Outline(html).ids
     assert "not drawn for a calibrated study" in html
+
+
+def test_labels_of_terms_and_of_sources_removed_since_the_parent(write_study, paper_text):
+    """The calibration tables name profile terms (``delta23sx sin``) and the revision's
+    diff names sources the child no longer has: both still get their drawing."""
+    text = re.sub(
+        r"^delta12x = .*$",
+        'delta12x = { band = 10, description = "carriage seat", drawing = "LS-1002" }',
+        paper_text,
+        flags=re.M,
+    )
+    parent = tolalloc.load_study(write_study(text, "parent.toml"))
+    child = tolalloc.load_study(write_study(paper_text, "child.toml"))
+    assert report_html.label_of(parent, None, "delta12x") == "carriage seat, LS-1002"
+    assert report_html.label_of(parent, None, "delta12x sin") == "carriage seat, LS-1002"
+    assert report_html.label_of(child, None, "delta12x") == ""
+    assert report_html.label_of(child, parent, "delta12x") == ""  # the child's own words win
+    gone = replace_tolerances(child, "delta12x")
+    assert report_html.label_of(gone, parent, "delta12x") == "carriage seat, LS-1002"
+    assert report_html.label_of(gone, None, "nothing") == ""
+
+
+def replace_tolerances(study, name):
+    """``study`` without a tolerance for ``name`` (as a child that dropped the source)."""
+    from dataclasses import replace
+
+    return replace(study, tolerances={k: v for k, v in study.tolerances.items() if k != name})

@@ -118,6 +118,7 @@ def context(review: Review, date: dt.date | None = None) -> dict:
         "capped": capped_sources(alloc),
         "has_parts": has_parts(study),
         "parts": {n: part_of(study, n) for n in study.sources},
+        "label_of": lambda name: label_of(study, review.parent, name),
         "band_yield_samples": min(review.samples, BAND_YIELD["samples"]),
         "rank_gap": RANK_GAP,
         "rank_top": RANK_TOP,
@@ -143,6 +144,19 @@ def part_of(study: Study, name: str) -> dict:
     out = {k: getattr(tol, k, None) or "" for k in ("description", "drawing", "note")}
     out["label"] = ", ".join(v for v in (out["description"], out["drawing"]) if v)
     return out
+
+
+def label_of(study: Study, parent, name: str) -> str:
+    """The description and drawing of ``name`` for tables that list more than the
+    study's own sources: a source removed since the parent takes the parent's words,
+    and a rail profile's term (``delta23sx sin``) those of its source."""
+    for s in (study, parent):
+        if s is None:
+            continue
+        base = max((n for n in s.sources if name.startswith(n)), key=len, default=None)
+        if base is not None and base in s.tolerances:
+            return part_of(s, base)["label"]
+    return ""
 
 
 def has_parts(study: Study) -> bool:
