@@ -151,6 +151,7 @@ def test_bundled_calibrated_study_parses(paper):
             "low < high",
         ),
         ({"drift": {"eps99": 5}}, "[calibration] drift eps99", "unknown source"),
+        ({"drift": {"eps65x": 5}}, "[calibration] drift eps65x", "did you mean 'eps56x'?"),
         ({"drift": {"delta23sx": 5}}, "[calibration] drift delta23sx", "constant along"),
         ({"drift": {"delta12x": -5}}, "[calibration] drift delta12x", "greater than zero"),
         ({"drift": {"delta12x": {"band": 5, "lock": True}}}, "[calibration] drift delta12x", ""),

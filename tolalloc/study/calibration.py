@@ -52,7 +52,7 @@ import numpy as np
 
 from tolalloc.errors import StudyError
 from tolalloc.study.reader import Reader
-from tolalloc.study.tolerances import DEFAULTS, parse_tolerance
+from tolalloc.study.tolerances import DEFAULTS, parse_tolerance, unknown_source
 
 MODELS = ("none", "offset", "rigid", "similarity", "affine", "polynomial")
 #: Models fitted to each image direction on its own, in that direction's units.
@@ -380,7 +380,7 @@ def _drift(r: Reader, t: dict, tolerances: dict, sources, doc: dict) -> dict:
     out = {}
     for name, entry in table.items():
         if name not in sources:
-            r.fail(f"{w} {name}", "unknown source")
+            r.fail(f"{w} {name}", unknown_source(name, sources))
         tol = tolerances.get(name)
         if tol is not None and tol.profile != "constant":
             r.fail(
