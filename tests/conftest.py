@@ -105,3 +105,14 @@ def one_point_text(paper_text, budget_x_px, tolerances="delta12x = 10\n", budget
     text = text.replace("x_px = 2.0", f"x_px = {budget_x_px!r}")
     text = text.replace("y_px = 2.0", f"y_px = {budget_y_px!r}")
     return text[: text.index("[tolerances]")] + "[tolerances]\n" + tolerances
+
+
+def assert_refused_in_one_line(proc, words) -> None:
+    """A subprocess refused its input as the CLI promises: exit 2, no traceback, one
+    line on stderr holding every one of ``words``."""
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr + proc.stdout
+    line = proc.stderr.strip()
+    assert len(line.splitlines()) == 1, line
+    for w in words:
+        assert w in line, line

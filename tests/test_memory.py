@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_refused_in_one_line
 
 import tolalloc
 from tolalloc import arguments
@@ -213,12 +214,7 @@ def run(*args):
 )  # fmt: skip
 def test_huge_field_refused_up_front(huge, args, words):
     p, seconds = run(args[0], huge, *args[1:])
-    assert p.returncode == 2, p.stderr
-    assert "Traceback" not in p.stderr + p.stdout
-    line = p.stderr.strip()
-    assert len(line.splitlines()) == 1, line
-    for w in words:
-        assert w in line, line
+    assert_refused_in_one_line(p, words)
     assert seconds < 20  # before any computation
 
 

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from conftest import assert_refused_in_one_line
 
 import tolalloc
 from tolalloc.analysis.ranking import MAX_EVALUATIONS
@@ -108,11 +109,6 @@ def test_review_cli_refuses_in_one_line_and_writes_nothing(wide, tmp_path, case,
     else:
         args = ("review", wide, "--samples", "64", "--sobol-samples", "64")
     p, seconds = run(*args, cwd=tmp_path)
-    assert p.returncode == 2, p.stderr
-    assert "Traceback" not in p.stderr + p.stdout
-    line = p.stderr.strip()
-    assert len(line.splitlines()) == 1, line
-    for w in words:
-        assert w in line, line
+    assert_refused_in_one_line(p, words)
     assert list(tmp_path.iterdir()) == []  # no reports/ folder, no temporary file
     assert seconds < 20  # the interpreter and the study; no analysis
