@@ -57,7 +57,9 @@ class LocalBackend:
         if self.workers <= 1 or len(jobs) <= 1:
             yield from (fn(study, *job) for job in jobs)
             return
-        with ThreadPoolExecutor(self.workers) as pool:
+        from tolalloc.model import kernels  # numba: only once blocks run
+
+        with ThreadPoolExecutor(self.workers, initializer=kernels.use_one_thread) as pool:
             futures = collections.deque()
             for job in jobs:  # a bounded window of blocks in flight
                 futures.append(pool.submit(fn, study, *job))

@@ -214,14 +214,15 @@ def simulate_block(
 
 def _fold_points(parts) -> tuple[np.ndarray, Moments]:
     """Each machine's worst |error| (2, n) and per-point moments over runs of points."""
+    from tolalloc.analysis.folding import fold  # numba: only once a block runs
+
     worst, means, m2s = None, [], []
     for err in parts:  # (2, n, b)
-        w = np.abs(err).max(axis=2)
+        w, mean, m2 = fold(err)
         worst = w if worst is None else np.maximum(worst, w)
-        part = Moments.of(np.moveaxis(err, 0, -1))
-        means.append(part.mean)
-        m2s.append(part.m2)
-        del err, part
+        means.append(mean)
+        m2s.append(m2)
+        del err
     n = worst.shape[1]
     return worst, Moments(n, np.concatenate(means), np.concatenate(m2s))
 

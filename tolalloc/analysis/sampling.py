@@ -69,6 +69,14 @@ class InputSpace:
             self.names += cols if len(cols) > 1 else [name] * len(cols)
             self.groups += [name] * len(cols)
         self.dimension = len(self.names)
+        # Sources that share a distribution (the same frozen object) take one inverse
+        # CDF call over all their columns: scipy's fixed cost per call is most of a
+        # call's time on a block, and the values are elementwise, so the same bits.
+        shared: dict[int, tuple] = {}
+        for _, _, col, dist in self._plan:
+            if dist is not None:
+                shared.setdefault(id(dist), (dist, []))[1].append(col)
+        self._shared = [(dist, np.array(cols)) for dist, cols in shared.values()]
 
     @staticmethod
     def _coefficient_names(tol: Tolerance):
@@ -89,8 +97,11 @@ class InputSpace:
         n, scale = u.shape[0], self.study.scale
         errors = np.zeros((n, len(self.study.sources)))
         rail = RailProfiles(n, self._travel) if self.varies_along_rail else None
+        drawn = {}
+        for dist, cols in self._shared:
+            drawn.update(zip(cols.tolist(), dist.ppf(u[:, cols]).T, strict=True))
         for i, tol, col, dist in self._plan:
-            values = self._values(tol, dist, u, col, n)
+            values = drawn[col] if dist is not None else self._values(tol, dist, u, col, n)
             if rail is not None and tol.name in self._rail_sources:
                 self._add_to_rail(rail, self._rail_sources.index(tol.name), tol, values, scale[i])
             else:

@@ -14,7 +14,9 @@ source's mean, half-width and spread comes from
 :func:`tolalloc.analysis.moments.source_bands`, the rail tables' shift from
 :func:`~tolalloc.analysis.moments.rail_table_shift_px`. The budget is a cvxpy
 Parameter, so a sweep or the bisection on s re-solves without recompiling
-(DPP). Solved with Clarabel.
+(DPP). Solved with Clarabel over the rows that bind: a few to start with, and any
+the solution exceeds added (:data:`START_ROWS`); every row is checked, so the
+optimum is the full problem's.
 """
 
 from __future__ import annotations
@@ -41,6 +43,15 @@ SOLVER_OPTIONS = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10, "warm_start": Fals
 #: on some budgets the first two end "inaccurate" and a warm restart finishes in a few
 #: iterations.
 SOLVER_ATTEMPTS = (SOLVER_OPTIONS, {"warm_start": False}, {"warm_start": True})
+#: Rows (field point and direction) a surrogate starts with, per direction: the largest
+#: stacks at the current bands, at the lower and at the upper bounds. Most rows of a
+#: field never bind, and Clarabel's time grows with the rows: a solution that exceeds a
+#: left-out row's budget adds that row and is solved again, so the optimum is the full
+#: problem's (every row is checked), found over a few of them.
+START_ROWS = 4
+#: A left-out row is exceeded when its stack is over its budget by more than this
+#: fraction of it (Clarabel's own feasibility tolerance is 1e-8).
+VIOLATION = 1e-9
 
 
 @dataclass
@@ -279,7 +290,7 @@ def _bounds(study, free):
 
 
 class Surrogate:
-    """The convex surrogate problem, compiled once, re-solved per budget.
+    """The convex surrogate problem, compiled once per set of rows, re-solved per budget.
 
     The variables are the bands relative to their current values (``T = T0 x``),
     so that every variable, and every cone's auxiliary variable, is near 1:
@@ -288,19 +299,34 @@ class Surrogate:
 
     def __init__(self, stackup: Stackup):
         self.s = s = stackup
-        study, T0 = s.study, s.current
         self.budget = cp.Parameter(2, nonneg=True, name="budget_px")
         self.x = cp.Variable(len(s.free), name="band_over_current")
-        E = np.eye(2)[s.direction]  # (R, 2): picks each row's budget
-        rhs = E @ self.budget - s.mean
-        G = s.G * T0
+        T0 = s.current
+        self._cost = sum(
+            s.study.cost_of(n).expression(self.x[i], T0[i]) for i, n in enumerate(s.free)
+        )
+        #: The rows in the problem (bool, shape (R,)); they only grow.
+        self.rows = np.zeros(len(s.direction), dtype=bool)
+        for T in (s.current, s.lower, s.upper):
+            stack = s.stack(T)
+            for d in (0, 1):
+                idx = np.flatnonzero(s.direction == d)
+                self.rows[idx[np.argsort(-stack[idx], kind="stable")[:START_ROWS]]] = True
+        self._compile()
+
+    def _compile(self):
+        """The problem over the rows in :attr:`rows` (DPP: re-solved per budget without
+        recompiling, until a row is added)."""
+        s, T0, r = self.s, self.s.current, self.rows
+        E = np.eye(2)[s.direction[r]]  # picks each row's budget
+        rhs = E @ self.budget - s.mean[r]
+        G = s.G[r] * T0
         if s.method == "rss":
-            lhs = cp.norm(cp.hstack([G @ cp.diag(self.x), s.spread[:, None]]), 2, axis=1)
+            lhs = cp.norm(cp.hstack([G @ cp.diag(self.x), s.spread[r, None]]), 2, axis=1)
         else:
-            lhs = G @ self.x + s.spread
+            lhs = G @ self.x + s.spread[r]
         self.constraints = [lhs <= rhs, self.x >= s.lower / T0, self.x <= s.upper / T0]
-        cost = sum(study.cost_of(n).expression(self.x[i], T0[i]) for i, n in enumerate(s.free))
-        self.problem = cp.Problem(cp.Minimize(cost), self.constraints)
+        self.problem = cp.Problem(cp.Minimize(self._cost), self.constraints)
 
     def solve(self, budget_px) -> np.ndarray:
         """Optimal free half-widths (drawing units, shape (F,)) for a budget ``(x_px, y_px)``.
@@ -316,6 +342,17 @@ class Surrogate:
         if np.any(self.s.slack(self.s.lower, budget_px) > 0):
             raise InfeasibleBudget(explain_infeasible(self.s, budget_px))
         self.budget.value = budget_px
+        while True:
+            T = self._solve_rows()
+            allowed = VIOLATION * budget_px[self.s.direction]
+            over = ~self.rows & (self.s.slack(T, budget_px) > allowed)
+            if not over.any():
+                return T
+            self.rows |= over
+            self._compile()
+
+    def _solve_rows(self) -> np.ndarray:
+        """The optimum over the rows in :attr:`rows`, drawing units."""
         status, cause = None, None
         for options in SOLVER_ATTEMPTS:
             try:

@@ -56,6 +56,7 @@ class ErrorModel:
         self._d_nominal = d[0]
         # Camera x of the object origin at q = 0: fixes where image x = object x.
         self._x_origin = M[0, 0, 3]
+        self._ideal = None
 
     def camera_points(self, errors, points, rail=None):
         """Camera-frame coordinates of object points at their view-plane crossing.
@@ -194,13 +195,27 @@ class ErrorModel:
         x_img = -q * self._d_nominal[0] - self._x_origin
         return x_img, self.camera.project(y_c, z_c)
 
+    def _ideal_image(self, points):
+        """:meth:`image` of the error-free machine, (1, m) each; the last field's is kept.
+
+        A Monte Carlo run asks for the same field's ideal image once a block: the
+        numpy path costs about as much per block as a tenth of the model.
+        """
+        P = np.atleast_2d(np.asarray(points, dtype=float))
+        kept = self._ideal
+        if kept is not None and kept[0].shape == P.shape and np.array_equal(kept[0], P):
+            return kept[1]
+        ideal = self.image(np.zeros((1, len(self.sources))), P)
+        self._ideal = (P.copy(), ideal)  # one tuple: a thread reads the old pair or the new
+        return ideal
+
     def image_error(self, errors, points, rail=None):
         """Exact image error ``(err_x_mm, err_y_mm)``, each (n, m); paper eq. (12).
 
         See :meth:`camera_points` for the arguments. Errors constant along the
         rail take the fused kernel of :mod:`tolalloc.model.kernels`.
         """
-        x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
+        x_ideal, y_ideal = self._ideal_image(points)
         if rail is None:
             return self._kernel(errors, points, x_ideal[0], y_ideal[0])
         if isinstance(rail, RailProfiles):
@@ -228,7 +243,7 @@ class ErrorModel:
             (the profile kernel writes into it) and scaled in place.
         """
         if isinstance(rail, RailProfiles):
-            x_ideal, y_ideal = self.image(np.zeros((1, len(self.sources))), points)
+            x_ideal, y_ideal = self._ideal_image(points)
             n, m = np.atleast_2d(errors).shape[0], len(x_ideal[0])
             out = np.empty((2, n, m))
             ex, ey = self._profile_kernel(errors, points, rail, x_ideal[0], y_ideal[0], out)

@@ -32,6 +32,15 @@ def threads() -> int:
     return nb.get_num_threads()
 
 
+def use_one_thread() -> None:
+    """Run this thread's kernels on one thread (numba's setting is per thread).
+
+    For threads that already run side by side, one block each: a kernel that
+    split its machines again would only add threads that wait on the same cores.
+    """
+    nb.set_num_threads(1)
+
+
 @nb.njit(cache=True, nogil=True)
 def _joint(e, o, out):
     """``out = Trans(o + delta) @ Rz @ Ry @ Rx`` for a joint's errors ``e`` (6,)."""

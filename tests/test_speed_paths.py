@@ -1,0 +1,139 @@
+"""The faster paths give the numbers of the plain ones: the one-pass fold against
+numpy's reductions, the surrogate over a few rows against the full problem, the
+shared inverse CDF against scipy per source, the kept ideal image against a
+fresh model, and block threads that do not split their kernels again."""
+
+from __future__ import annotations
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from conftest import PAPER
+from scipy import stats
+
+from tolalloc.analysis import surrogate as surrogate_module
+from tolalloc.analysis.backends import LocalBackend
+from tolalloc.analysis.folding import fold
+from tolalloc.analysis.sampling import space_for
+from tolalloc.analysis.surrogate import Stackup, Surrogate
+from tolalloc.study.loader import load_study
+
+
+@pytest.mark.parametrize("shape", [(2, 2048, 132), (2, 1, 5), (3, 700, 1), (2, 33, 17)])
+def test_fold_is_numpys_reductions_bit_for_bit(shape):
+    rng = np.random.default_rng(sum(shape))
+    # Offsets and scales of many magnitudes: summation order would show in the last bits.
+    err = rng.normal(size=shape) * 10.0 ** rng.integers(-4, 4, shape[2]) + rng.normal(size=shape[2])
+    worst, mean, m2 = fold(err)
+    n = shape[1]
+    # Sums machine after machine (cumsum is sequential), as numpy's reductions take them
+    # over a non-contiguous axis: the Monte Carlo's numbers before the fold, for m > 1.
+    want_mean = np.cumsum(err, axis=1)[:, -1] / n
+    want_m2 = np.cumsum((err - want_mean[:, None, :]) ** 2, axis=1)[:, -1]
+    np.testing.assert_array_equal(worst, np.abs(err).max(axis=2))
+    np.testing.assert_array_equal(mean, want_mean.T)
+    np.testing.assert_array_equal(m2, want_m2.T)
+    if shape[2] > 1:
+        np.testing.assert_array_equal(mean, err.mean(axis=1).T)
+
+
+def test_fold_takes_strided_input_and_flags_nan_per_machine():
+    rng = np.random.default_rng(1)
+    err = rng.normal(size=(2, 50, 40))[:, ::2, ::3]  # not contiguous
+    err[1, 7, 4] = np.nan
+    worst, _, _ = fold(err)
+    assert np.isnan(worst[1, 7]) and np.isfinite(np.delete(worst[1], 7)).all()
+    np.testing.assert_array_equal(worst[0], np.abs(err[0]).max(axis=1))
+
+
+def test_moments_do_not_depend_on_runs_of_one_point(paper):
+    """numpy sums a contiguous axis pairwise, so a run of one field point (the last of
+    an uneven split) once had other bits than the same point in a longer run."""
+    from tolalloc.analysis.montecarlo import simulate_block
+
+    space = space_for(paper)
+    whole = simulate_block(paper, space, 3, 0, 300)
+    for points in (1, 5):
+        runs = simulate_block(paper, space, 3, 0, 300, points)
+        np.testing.assert_array_equal(runs.moments.mean, whole.moments.mean)
+        np.testing.assert_array_equal(runs.moments.m2, whole.moments.m2)
+        np.testing.assert_array_equal(runs.max, whole.max)
+
+
+def _full_problem(s: Stackup, budget):
+    """Every row of the stack in one problem (what the surrogate solved before it
+    started from a few rows), in the same scaled variables."""
+    x = cp.Variable(len(s.free))
+    T0 = s.current
+    rhs = np.asarray(budget)[s.direction] - s.mean
+    if s.method == "rss":
+        lhs = cp.norm(cp.hstack([(s.G * T0) @ cp.diag(x), s.spread[:, None]]), 2, axis=1)
+    else:
+        lhs = (s.G * T0) @ x + s.spread
+    cost = sum(s.study.cost_of(n).expression(x[i], T0[i]) for i, n in enumerate(s.free))
+    cons = [lhs <= rhs, x >= s.lower / T0, x <= s.upper / T0]
+    tight = {"tol_gap_abs": 1e-10, "tol_gap_rel": 1e-10}
+    cp.Problem(cp.Minimize(cost), cons).solve(solver=cp.CLARABEL, **tight)
+    return np.clip(x.value * T0, s.lower, s.upper)
+
+
+@pytest.mark.parametrize("method", ["rss", "wc"])
+@pytest.mark.parametrize("start_rows", [1, surrogate_module.START_ROWS])
+def test_surrogate_over_few_rows_is_the_full_optimum(paper, method, start_rows, monkeypatch):
+    monkeypatch.setattr(surrogate_module, "START_ROWS", start_rows)
+    stack = Stackup.of(paper, method, 3.0)
+    sur = Surrogate(stack)
+    started = int(sur.rows.sum())
+    for budget in [(2.0, 2.0), (1.4, 2.6), (3.0, 1.2)]:
+        T = sur.solve(budget)
+        np.testing.assert_allclose(T, _full_problem(stack, budget), rtol=2e-5)
+        # Every row, in the problem or not, meets its budget.
+        assert np.all(stack.slack(T, budget) <= 1e-7 * np.asarray(budget)[stack.direction])
+    assert started <= 6 * start_rows < len(stack.direction)
+    if start_rows == 1 and method == "rss":  # (a worst case binds at one corner)
+        assert sur.rows.sum() > started  # rows were added and the problem solved again
+
+
+def test_shared_inverse_cdf_draws_each_source_as_scipy_alone(paper):
+    space = space_for(paper)
+    u = np.random.default_rng(5).random((300, space.dimension))
+    machines = space.map(u)
+    checked = 0
+    for i, name in enumerate(paper.sources):
+        tol = paper.tolerances.get(name)
+        if tol is None or tol.profile != "constant" or tol.distribution != "normal":
+            continue
+        if name in paper.chain.rail_joint.sources:  # these ride with the rail's profiles
+            continue
+        col = space.names.index(name)
+        dist = stats.norm(loc=tol.process_mean, scale=tol.half_width / tol.coverage)
+        want = dist.ppf(np.clip(u[:, col], 2.0**-53, 1 - 2.0**-53)) * paper.scale[i]
+        np.testing.assert_array_equal(machines.errors[:, i], want, err_msg=name)
+        checked += 1
+    assert checked >= 20  # sources share a distribution in threes and more
+
+
+def test_the_kept_ideal_image_follows_the_points_not_the_array():
+    model = load_study(PAPER).model
+    E = np.random.default_rng(2).normal(size=(4, len(model.sources))) * 1e-3
+    P = np.array([[0.0, 0.0], [10.0, -20.0], [-30.0, 40.0]])
+    model.image_error(E, P)
+    P[1] = [55.0, 5.0]  # the same array, other points
+    fresh = load_study(PAPER).model
+    for got, want in zip(model.image_error(E, P), fresh.image_error(E, P), strict=True):
+        np.testing.assert_array_equal(got, want)
+
+
+def _numba_threads(study, k):
+    import numba
+
+    return numba.get_num_threads()
+
+
+def test_block_threads_run_their_kernels_on_one_thread(paper):
+    import numba
+
+    before = numba.get_num_threads()
+    got = list(LocalBackend(2).map(_numba_threads, paper, [(k,) for k in range(6)]))
+    assert got == [1] * 6
+    assert numba.get_num_threads() == before  # the caller's setting is its own
