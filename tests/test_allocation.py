@@ -501,6 +501,42 @@ def test_bisection_stops_as_soon_as_the_bracket_is_within_two_percent():
     assert scale == 0.3671875
 
 
+class _Undecided(_Threshold):
+    """Passes up to ``passes``, stops undecided up to ``undecided``, fails above."""
+
+    def __init__(self, passes, undecided):
+        super().__init__(passes)
+        self.undecided = undecided
+
+    def __call__(self, scale):
+        from dataclasses import replace
+
+        trial = super().__call__(scale)
+        if self.passes < scale <= self.undecided:
+            trial = replace(trial, decision="undecided")
+        return trial
+
+
+def test_an_undecided_trial_after_a_pass_ends_the_bisection():
+    """By hand: 1.0 fails, 0.5 passes, 0.75 is undecided: the search ends at 0.5, where
+    plain bisection would go on to 0.625, 0.5625, ... (each undecided as well)."""
+    from tolalloc.analysis.allocation import _bisect
+
+    fake = _Undecided(passes=0.55, undecided=0.8)
+    scale, trial = _bisect(fake, (1.0, 1.0), 0.99)
+    assert fake.tried == [1.0, 0.5, 0.75] and scale == 0.5 and trial.passed
+
+
+def test_an_undecided_trial_before_any_pass_is_a_failure():
+    """By hand: 1.0 and 0.5 undecided, 0.25 passes, then bisection until 0.375 is
+    undecided."""
+    from tolalloc.analysis.allocation import _bisect
+
+    fake = _Undecided(passes=0.3, undecided=1.0)
+    scale, _ = _bisect(fake, (1.0, 1.0), 0.99)
+    assert fake.tried == [1.0, 0.5, 0.25, 0.375] and scale == 0.25
+
+
 def test_bisection_stops_at_once_when_the_full_budget_passes():
     from tolalloc.analysis.allocation import _bisect
 

@@ -873,4 +873,30 @@ def main() -> None:
     import warnings
 
     warnings.showwarning = _one_line_warning
-    app()
+    try:
+        app()
+    except SystemExit as exc:
+        _end(exc.code)
+    _end(0)
+
+
+def _end(code) -> None:
+    """End the process once its work is done, without tearing the interpreter down.
+
+    Python's finalization frees every module's objects one by one: with numba's
+    kernels and cvxpy loaded that took half a second after a review had written its
+    report (measured on the paper study). Exit handlers still run and the standard
+    streams are flushed first; a message as the code goes to stderr, as ``sys.exit``.
+    """
+    import atexit
+
+    if isinstance(code, str):
+        print(code, file=sys.stderr)
+        code = 1
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more to say
+            pass
+    os._exit(0 if code is None else int(code))

@@ -22,6 +22,7 @@ from tolalloc import arguments
 from tolalloc.analysis.cost_curve import sweep
 from tolalloc.analysis.montecarlo import Progress
 from tolalloc.analysis.rounding import Grid, repair, round_down
+from tolalloc.analysis.sequential import UNDECIDED
 from tolalloc.analysis.stacks import check_surrogate_size
 from tolalloc.analysis.surrogate import METHODS, Stackup, Surrogate, explain_infeasible
 from tolalloc.analysis.verification import Attempt, Trial, Verifier
@@ -373,6 +374,7 @@ def _bisect(try_scale, budget, target) -> tuple[float, Trial]:
     Each trial passes (Monte Carlo clears the target), fails, or is infeasible
     (no bands within the bounds meet the scaled stack). Passing scales are kept
     as the lower bracket, failing ones as the upper, infeasible ones as a floor.
+    A trial left undecided once a scale has passed ends the search at that pass.
     """
     floor, fail, best, last_infeasible = 0.0, None, None, None
     scale = 1.0
@@ -388,6 +390,11 @@ def _bisect(try_scale, budget, target) -> tuple[float, Trial]:
                 best = (scale, trial)
             else:
                 fail = scale
+            if best and trial.decision == UNDECIDED:
+                # Its yield is the target's to within what the largest run resolves: a
+                # scale between it and the last pass would stop undecided at the same
+                # cost (about a quarter of the paper study's machines went to one).
+                return best
         lo = best[0] if best else floor
         hi = fail if fail is not None else 1.0
         if best and (best[0] == 1.0 or (hi - lo) / hi < BISECTION["rtol"]):

@@ -12,6 +12,7 @@ import weakref
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import special, stats
 
 from tolalloc.analysis.moments import frozen_distribution, standard_deviation
 from tolalloc.model.profiles import RailProfiles, scaled_legendre
@@ -73,10 +74,18 @@ class InputSpace:
         # CDF call over all their columns: scipy's fixed cost per call is most of a
         # call's time on a block, and the values are elementwise, so the same bits.
         shared: dict[int, tuple] = {}
-        for _, _, col, dist in self._plan:
+        for i, _, col, dist in self._plan:
             if dist is not None:
-                shared.setdefault(id(dist), (dist, []))[1].append(col)
-        self._shared = [(dist, np.array(cols)) for dist, cols in shared.values()]
+                _, cols, sources = shared.setdefault(id(dist), (dist, [], []))
+                cols.append(col)
+                sources.append(i)
+        self._shared = [(dist, np.array(cols), sources) for dist, cols, sources in shared.values()]
+        # Likewise polynomial profiles of one degree: one exact-extrema scaling for all.
+        curves: dict[int, list] = {}
+        for i, tol, col, _ in self._plan:
+            if tol.random and tol.profile == "polynomial":
+                curves.setdefault(tol.degree, []).append((i, col, tol))
+        self._curves = list(curves.values())
 
     @staticmethod
     def _coefficient_names(tol: Tolerance):
@@ -97,11 +106,13 @@ class InputSpace:
         n, scale = u.shape[0], self.study.scale
         errors = np.zeros((n, len(self.study.sources)))
         rail = RailProfiles(n, self._travel) if self.varies_along_rail else None
-        drawn = {}
-        for dist, cols in self._shared:
-            drawn.update(zip(cols.tolist(), dist.ppf(u[:, cols]).T, strict=True))
+        drawn = {}  # by source index
+        for dist, cols, sources in self._shared:
+            drawn.update(zip(sources, _inverse_cdf(dist, u[:, cols]).T, strict=True))
+        for group in self._curves:
+            drawn.update(_scaled_curves(group, u))
         for i, tol, col, dist in self._plan:
-            values = drawn[col] if dist is not None else self._values(tol, dist, u, col, n)
+            values = drawn[i] if i in drawn else self._values(tol, dist, u, col, n)
             if rail is not None and tol.name in self._rail_sources:
                 self._add_to_rail(rail, self._rail_sources.index(tol.name), tol, values, scale[i])
             else:
@@ -132,6 +143,34 @@ class InputSpace:
             rail.add_constant(component, values * scale)
             if tol.profile == "table":
                 rail.add_table(component, tol.table[:, 0], tol.table[:, 1] * scale)
+
+
+def _inverse_cdf(dist, u):
+    """``dist.ppf(u)`` for ``u`` in (0, 1), any shape.
+
+    A normal's is ``ndtri(u) * scale + loc``: what scipy's ``norm.ppf`` computes
+    once it has checked and broadcast its arguments, which takes ten passes over a
+    block and twice as long as the function itself. Called directly, the same bits.
+    """
+    if (
+        isinstance(dist.dist, type(stats.norm))
+        and not dist.args
+        and set(dist.kwds) == {"loc", "scale"}
+    ):
+        return special.ndtri(u) * dist.kwds["scale"] + dist.kwds["loc"]
+    return dist.ppf(u)
+
+
+def _scaled_curves(group, u):
+    """Per source of the group ``(index, column, tolerance)``, polynomial profiles of one
+    degree: its Legendre coefficients, all scaled in one call (each curve by itself, so
+    the same bits)."""
+    n, deg = u.shape[0], group[0][2].degree
+    shape = np.hstack([2.0 * u[:, c + 1 : c + 1 + deg].T - 1.0 for _, c, _ in group])
+    amplitude = np.concatenate([t.half_width * u[:, c] for _, c, t in group])
+    centre = np.concatenate([np.full(n, t.centre) for _, _, t in group])
+    C = scaled_legendre(shape, amplitude, centre)
+    return {i: C[:, k * n : (k + 1) * n] for k, (i, _, _) in enumerate(group)}
 
 
 _SPACES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
