@@ -517,24 +517,29 @@ class _Undecided(_Threshold):
         return trial
 
 
-def test_an_undecided_trial_after_a_pass_ends_the_bisection():
-    """By hand: 1.0 fails, 0.5 passes, 0.75 is undecided: the search ends at 0.5, where
-    plain bisection would go on to 0.625, 0.5625, ... (each undecided as well)."""
+def test_an_undecided_trial_close_above_a_pass_ends_the_bisection():
+    """By hand: passes up to 0.36, undecided up to 0.40. Halve to a pass (0.25), then
+    0.375 is undecided 33 % above it (go on), 0.3125, 0.34375 and 0.359375 pass, and
+    0.3671875 is undecided 2.1 % above 0.359375, within 4 %: the search ends there,
+    where the 2 % bracket alone would have tried 0.36328125 too (undecided again)."""
     from tolalloc.analysis.allocation import _bisect
 
-    fake = _Undecided(passes=0.55, undecided=0.8)
+    fake = _Undecided(passes=0.36, undecided=0.40)
     scale, trial = _bisect(fake, (1.0, 1.0), 0.99)
-    assert fake.tried == [1.0, 0.5, 0.75] and scale == 0.5 and trial.passed
+    assert fake.tried == [1.0, 0.5, 0.25, 0.375, 0.3125, 0.34375, 0.359375, 0.3671875]
+    assert scale == 0.359375 and trial.passed
 
 
-def test_an_undecided_trial_before_any_pass_is_a_failure():
-    """By hand: 1.0 and 0.5 undecided, 0.25 passes, then bisection until 0.375 is
-    undecided."""
+def test_an_undecided_trial_far_above_a_pass_or_before_any_is_a_failure():
+    """By hand: 1.0 and 0.5 undecided (no pass yet: halve), 0.25 passes, 0.375 and 0.3125
+    undecided but 33 % and 20 % above it (bisect on), 0.28125 and 0.296875 pass, and
+    0.3046875 is undecided 2.6 % above 0.296875: the end."""
     from tolalloc.analysis.allocation import _bisect
 
     fake = _Undecided(passes=0.3, undecided=1.0)
     scale, _ = _bisect(fake, (1.0, 1.0), 0.99)
-    assert fake.tried == [1.0, 0.5, 0.25, 0.375] and scale == 0.25
+    assert fake.tried == [1.0, 0.5, 0.25, 0.375, 0.3125, 0.28125, 0.296875, 0.3046875]
+    assert scale == 0.296875
 
 
 def test_bisection_stops_at_once_when_the_full_budget_passes():

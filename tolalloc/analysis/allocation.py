@@ -45,6 +45,8 @@ __all__ = [
 ]
 
 BISECTION = {"max_halvings": 8, "rtol": 0.02, "max_steps": 8}
+#: An undecided trial this close above the last passing scale (relative) ends the bisection.
+UNDECIDED_GAP = 2 * BISECTION["rtol"]
 #: The rounded bands may exceed the surrogate budget by this fraction of it (the
 #: solver's optimum itself sits on it only to its tolerance).
 SURROGATE_RTOL = 1e-7
@@ -374,7 +376,8 @@ def _bisect(try_scale, budget, target) -> tuple[float, Trial]:
     Each trial passes (Monte Carlo clears the target), fails, or is infeasible
     (no bands within the bounds meet the scaled stack). Passing scales are kept
     as the lower bracket, failing ones as the upper, infeasible ones as a floor.
-    A trial left undecided once a scale has passed ends the search at that pass.
+    A trial left undecided within :data:`UNDECIDED_GAP` of the last pass ends the search
+    at that pass.
     """
     floor, fail, best, last_infeasible = 0.0, None, None, None
     scale = 1.0
@@ -390,10 +393,10 @@ def _bisect(try_scale, budget, target) -> tuple[float, Trial]:
                 best = (scale, trial)
             else:
                 fail = scale
-            if best and trial.decision == UNDECIDED:
-                # Its yield is the target's to within what the largest run resolves: a
-                # scale between it and the last pass would stop undecided at the same
-                # cost (about a quarter of the paper study's machines went to one).
+            if best and trial.decision == UNDECIDED and scale - best[0] < UNDECIDED_GAP * scale:
+                # Its yield is the target's to within what the largest run resolves, and
+                # so, this close, is a scale between it and the last pass: that run would
+                # stop undecided too, at the most machines (a quarter of the paper study's).
                 return best
         lo = best[0] if best else floor
         hi = fail if fail is not None else 1.0
