@@ -137,3 +137,30 @@ def test_block_threads_run_their_kernels_on_one_thread(paper):
     got = list(LocalBackend(2).map(_numba_threads, paper, [(k,) for k in range(6)]))
     assert got == [1] * 6
     assert numba.get_num_threads() == before  # the caller's setting is its own
+
+
+@pytest.mark.parametrize("degree", [2, 3, 5])
+def test_polynomial_covariance_is_that_of_the_samplers_curves(degree):
+    """The calibration's covariance of a polynomial profile's Legendre coefficients, from
+    the single-source path, against the sampler's grouped path (same bits) and against
+    curves scaled here on a dense grid (extrema to about 1e-8 of the span)."""
+    from numpy.polynomial import legendre
+
+    from tolalloc.analysis.calibration import POLY_MOMENT_SAMPLES, polynomial_covariance
+    from tolalloc.analysis.sampling import _scaled_curves
+    from tolalloc.study.types import Tolerance
+
+    half = 2.5
+    cov = polynomial_covariance(degree, half)
+    tol = Tolerance("p", -half, half, "uniform", profile="polynomial", degree=degree)
+    u = np.random.default_rng(20250101).random((POLY_MOMENT_SAMPLES, degree + 1))
+    C = _scaled_curves([(0, 0, tol)], u)[0]
+    np.testing.assert_array_equal(cov, C @ C.T / POLY_MOMENT_SAMPLES)
+    s, k = np.linspace(-1.0, 1.0, 20_001), 300
+    coef = np.vstack([np.zeros(len(u)), 2.0 * u[:, 1:].T - 1.0])
+    values = legendre.legval(s, coef[:, :k])  # (k, len(s)): the first k curves
+    lo, hi = values.min(axis=1), values.max(axis=1)
+    gain = 2.0 * half * u[:k, 0] / (hi - lo)
+    mine = coef[:, :k] * gain
+    mine[0] = -gain * 0.5 * (hi + lo)
+    np.testing.assert_allclose(mine, C[:, :k], rtol=1e-6, atol=1e-8 * half)

@@ -367,7 +367,7 @@ def polynomial_covariance(degree: int, half_width: float) -> np.ndarray:
 
     tol = Tolerance("p", -half_width, half_width, "uniform", profile="polynomial", degree=degree)
     u = np.random.default_rng(20250101).random((POLY_MOMENT_SAMPLES, degree + 1))
-    C = InputSpace._values(tol, None, u, 0, POLY_MOMENT_SAMPLES)  # (degree + 1, n)
+    C = InputSpace._values(tol, u, 0, POLY_MOMENT_SAMPLES)  # (degree + 1, n)
     return C @ C.T / POLY_MOMENT_SAMPLES  # about the known mean 0 (symmetric draws)
 
 

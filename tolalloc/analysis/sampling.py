@@ -111,8 +111,8 @@ class InputSpace:
             drawn.update(zip(sources, _inverse_cdf(dist, u[:, cols]).T, strict=True))
         for group in self._curves:
             drawn.update(_scaled_curves(group, u))
-        for i, tol, col, dist in self._plan:
-            values = drawn[i] if i in drawn else self._values(tol, dist, u, col, n)
+        for i, tol, col, _ in self._plan:
+            values = drawn[i] if i in drawn else self._values(tol, u, col, n)
             if rail is not None and tol.name in self._rail_sources:
                 self._add_to_rail(rail, self._rail_sources.index(tol.name), tol, values, scale[i])
             else:
@@ -120,8 +120,13 @@ class InputSpace:
         return Machines(errors, rail)
 
     @staticmethod
-    def _values(tol: Tolerance, dist, u, col, n):
-        """Per machine: the value (drawing units) or the profile's coefficients."""
+    def _values(tol: Tolerance, u, col, n):
+        """Per machine: a fixed value (drawing units), or a profile's coefficients.
+
+        Distributions (constant and table sources) are drawn in groups by :meth:`map`,
+        and so are polynomials there (one call per degree); this draws one polynomial
+        for :mod:`tolalloc.analysis.calibration`'s moments.
+        """
         if not tol.random:
             return np.full(n, tol.centre)
         if tol.profile == "polynomial":
@@ -129,7 +134,7 @@ class InputSpace:
             return scaled_legendre(shape, tol.half_width * u[:, col], tol.centre)
         if tol.profile == "periodic":
             return tol.half_width * u[:, col], 2.0 * np.pi * u[:, col + 1]
-        return dist.ppf(u[:, col])
+        raise AssertionError(f"{tol.name}: a distribution is drawn in its group")  # see map
 
     @staticmethod
     def _add_to_rail(rail: RailProfiles, component, tol: Tolerance, values, scale):

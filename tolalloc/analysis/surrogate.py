@@ -299,8 +299,8 @@ class Surrogate:
 
     def __init__(self, stackup: Stackup):
         self.s = s = stackup
-        self.budget = cp.Parameter(2, nonneg=True, name="budget_px")
-        self.x = cp.Variable(len(s.free), name="band_over_current")
+        self.budget = cp.Parameter(2)  # (x_px, y_px)
+        self.x = cp.Variable(len(s.free))  # the free bands over their current values
         T0 = s.current
         self._cost = sum(
             s.study.cost_of(n).expression(self.x[i], T0[i]) for i, n in enumerate(s.free)
@@ -322,7 +322,7 @@ class Surrogate:
         rhs = E @ self.budget - s.mean[r]
         G = s.G[r] * T0
         if s.method == "rss":
-            lhs = cp.norm(cp.hstack([G @ cp.diag(self.x), s.spread[r, None]]), 2, axis=1)
+            lhs = cp.norm(cp.hstack([G @ cp.diag(self.x), s.spread[r, None]]), axis=1)
         else:
             lhs = G @ self.x + s.spread[r]
         self.constraints = [lhs <= rhs, self.x >= s.lower / T0, self.x <= s.upper / T0]
