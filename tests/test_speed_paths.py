@@ -164,3 +164,32 @@ def test_polynomial_covariance_is_that_of_the_samplers_curves(degree):
     mine = coef[:, :k] * gain
     mine[0] = -gain * 0.5 * (hi + lo)
     np.testing.assert_allclose(mine, C[:, :k], rtol=1e-6, atol=1e-8 * half)
+
+
+@pytest.mark.parametrize("shape", [(2, 2048, 138, 6), (2, 5, 3, 1), (2, 40, 7, 12)])
+def test_the_correction_is_numpys_parameter_by_parameter_bit_for_bit(shape):
+    from tolalloc.analysis.folding import subtract_correction
+
+    D, n, b, p = shape
+    rng = np.random.default_rng(sum(shape))
+    e = rng.normal(size=(D, n, b)) * 10.0 ** rng.integers(-3, 3, b)
+    theta, apply = rng.normal(size=(n, p)), rng.normal(size=(D, b, p)) * 1e-2
+    want = e.copy()
+    for k in range(p):  # what the calibrated Monte Carlo did before, one temporary each
+        want -= theta[None, :, k, None] * apply[:, None, :, k]
+    got = e.copy()
+    assert subtract_correction(got, theta, apply) is got
+    np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="C-contiguous"):
+        subtract_correction(e[:, ::2], theta[::2], apply)
+
+
+def test_image_error_array_is_the_stacked_image_error(paper):
+    space = space_for(paper)
+    machines = space.map(np.random.default_rng(4).random((50, space.dimension)))
+    P = paper.field_mm[::7]
+    for rail in (machines.rail, None):
+        got = paper.model.image_error_array(machines.errors, P, rail)
+        np.testing.assert_array_equal(
+            got, np.stack(paper.model.image_error(machines.errors, P, rail))
+        )

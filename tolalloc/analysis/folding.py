@@ -60,3 +60,42 @@ def fold(err: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     worst, mean, m2 = np.empty((D, n)), np.empty((m, D)), np.empty((m, D))
     _fold(err, worst, mean, m2)
     return worst, mean, m2
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _subtract(e, theta, apply):
+    D, n, b = e.shape
+    for d in range(D):
+        for i in range(n):
+            for k in range(theta.shape[1]):
+                t = theta[i, k]
+                for j in range(b):
+                    e[d, i, j] -= t * apply[d, j, k]
+
+
+def subtract_correction(e: np.ndarray, theta: np.ndarray, apply: np.ndarray) -> np.ndarray:
+    """``e -= sum_k theta[:, k] apply[:, :, k]``, in place, parameter after parameter.
+
+    Each machine's calibrated correction taken off its errors in one pass, with the
+    numbers of numpy's ``e -= theta[None, :, k, None] * apply[:, None, :, k]`` for
+    ``k = 0, 1, ...`` (each product rounded, then subtracted, in that order), which
+    made a temporary of the block's size per parameter.
+
+    Parameters
+    ----------
+    e : ndarray, shape (D, n, b)
+        Errors per direction, machine and point, C-contiguous, changed in place.
+    theta : ndarray, shape (n, p)
+        Each machine's fitted parameters.
+    apply : ndarray, shape (D, b, p)
+        Each parameter's effect at each point.
+
+    Returns
+    -------
+    ndarray
+        ``e``.
+    """
+    if not e.flags.c_contiguous or e.dtype != np.float64:
+        raise ValueError("e must be a C-contiguous float64 array")  # it is changed in place
+    _subtract(e, np.ascontiguousarray(theta, dtype=float), np.ascontiguousarray(apply, dtype=float))
+    return e

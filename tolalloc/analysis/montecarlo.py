@@ -235,6 +235,8 @@ def _calibrated_parts(study: Study, machines: Machines, rng, slices):
     correction is summed parameter by parameter, so that no run's size changes a
     bit. Returns ``(runs, lengths_um)``, lengths (n, k) as inspection_errors.
     """
+    from tolalloc.analysis.folding import subtract_correction  # numba: only once a block runs
+
     cal, model = study.calibration, study.model
     fit = calibration.correction_for(study, cal)
     n, mf = len(machines.errors), len(study.field_mm)
@@ -244,21 +246,20 @@ def _calibrated_parts(study: Study, machines: Machines, rng, slices):
     sigma = calibration.noise_sigma(cal, study.camera)
     noise = None
     if fit.fitted and np.any(sigma > 0):
-        noise = rng.standard_normal((2, n, len(fit.target.points))) * sigma[:, None, None]
+        noise = rng.standard_normal((2, n, len(fit.target.points)))
+        noise *= sigma[:, None, None]  # in place: a block's target is the largest array here
     judged = machines.errors if drift is None else machines.errors + drift
     theta = None
     if fit.fitted:
-        e_T = np.stack(model.image_error(machines.errors, fit.target.points, machines.rail))
+        e_T = model.image_error_array(machines.errors, fit.target.points, machines.rail)
         if noise is not None:
-            e_T = e_T + noise
+            e_T += noise
         theta = np.moveaxis(e_T, 0, 1).reshape(n, -1) @ fit.solve.T  # (n, p): one fit a machine
     apply = fit.apply.reshape(2, len(fit.judged.points), -1)
 
     def residual(rows):
-        e = np.stack(model.image_error(judged, fit.judged.points[rows], machines.rail))
-        for k in range(0 if theta is None else theta.shape[1]):
-            e -= theta[None, :, k, None] * apply[:, None, rows, k]
-        return e
+        e = model.image_error_array(judged, fit.judged.points[rows], machines.rail)
+        return e if theta is None else subtract_correction(e, theta, apply[:, rows])
 
     # The lengths' ends go through the model with the first run (one call less a
     # block; each point's errors are the same bits whatever points it is called with).

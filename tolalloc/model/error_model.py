@@ -223,6 +223,17 @@ class ErrorModel:
         x_img, y_img = self.image(errors, points, rail)
         return x_img - x_ideal, y_img - y_ideal
 
+    def image_error_array(self, errors, points, rail=None) -> np.ndarray:
+        """:meth:`image_error` as one array ``(2, n, m)``, mm: the same numbers as
+        ``np.stack(image_error(...))``, which the profile kernel writes in place (no copy)."""
+        if isinstance(rail, RailProfiles):
+            x_ideal, y_ideal = self._ideal_image(points)
+            n, m = np.atleast_2d(errors).shape[0], len(x_ideal[0])
+            out = np.empty((2, n, m))
+            self._profile_kernel(errors, points, rail, x_ideal[0], y_ideal[0], out)
+            return out
+        return np.stack(self.image_error(errors, points, rail))
+
     def pixel_error(self, errors, points, rail=None):
         """Exact image error in pixels, as :meth:`image_error` over the camera's pitches.
 
