@@ -1,4 +1,5 @@
-"""A block's pixel errors folded into its statistics in one pass over memory.
+"""A block's errors folded into its statistics, and a calibrated block's correction
+taken off its errors, each in one pass over memory.
 
 numpy would make five passes over the (2, n, m) errors (their absolute values,
 the maxima, the means, the deviations and their squares), each a temporary of
