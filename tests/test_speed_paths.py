@@ -1,4 +1,4 @@
-"""The faster paths give the numbers of the plain ones: the one-pass fold against
+"""The faster paths give the numbers of the plain ones: the fold against
 numpy's reductions, the surrogate over a few rows against the full problem, the
 shared inverse CDF against scipy per source, the kept ideal image against a
 fresh model, and block threads that do not split their kernels again."""

@@ -1,12 +1,13 @@
 """A block's errors folded into its statistics, and a calibrated block's correction
-taken off its errors, each in one pass over memory.
+taken off its errors.
 
-numpy would make five passes over the (2, n, m) errors (their absolute values,
-the maxima, the means, the deviations and their squares), each a temporary of
-the block's size: on the paper study that took about as long as a third of
-the model. The sums run in the order numpy's reductions take (machine by
-machine for every point), so the numbers are the same bits as
-:meth:`tolalloc.analysis.streaming.Moments.of`.
+The fold is numpy's, with one temporary of the block's size instead of three (the
+maxima without absolute values, the squares in place). A numba fold in one pass
+was faster by about 2 ms a block but added half a second to the first run's
+compilation, whose target it then missed. Every sum runs machine after machine
+for every point, so the numbers are the bits
+:meth:`tolalloc.analysis.streaming.Moments.of` gave for runs of more than one
+point, and a run of one point now has them too.
 """
 
 from __future__ import annotations
@@ -15,29 +16,16 @@ import numba as nb
 import numpy as np
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _fold(err, worst, mean, m2):
-    D, n, m = err.shape
-    for d in range(D):
-        for j in range(m):
-            mean[j, d] = 0.0
-            m2[j, d] = 0.0
-        for i in range(n):
-            w = 0.0
-            bad = False
-            for j in range(m):
-                v = err[d, i, j]
-                mean[j, d] += v
-                a = abs(v)
-                bad |= np.isnan(v)
-                w = a if a > w else w
-            worst[d, i] = np.nan if bad else w
-        for j in range(m):
-            mean[j, d] /= n
-        for i in range(n):
-            for j in range(m):
-                dev = err[d, i, j] - mean[j, d]
-                m2[j, d] += dev * dev
+def _sums(values: np.ndarray) -> np.ndarray:
+    """Sums over axis 1 of ``(D, n, b)``, machine after machine.
+
+    numpy reduces a non-contiguous axis in order but a contiguous one pairwise: with
+    one point (``b = 1``, the last run of an uneven split) the machines' axis is the
+    contiguous one, so that run is summed by ``cumsum``, which is sequential.
+    """
+    if values.shape[2] > 1:
+        return values.sum(axis=1)
+    return np.cumsum(values, axis=1)[:, -1]
 
 
 def fold(err: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -46,7 +34,7 @@ def fold(err: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     Parameters
     ----------
     err : ndarray, shape (D, n, m)
-        Errors per direction, machine and point (pixels); C-contiguous.
+        Errors per direction, machine and point (pixels).
 
     Returns
     -------
@@ -56,11 +44,13 @@ def fold(err: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         Per point and direction: the mean over the machines, and the sum of
         squared deviations from it.
     """
-    err = np.ascontiguousarray(err, dtype=float)
-    D, n, m = err.shape
-    worst, mean, m2 = np.empty((D, n)), np.empty((m, D)), np.empty((m, D))
-    _fold(err, worst, mean, m2)
-    return worst, mean, m2
+    err = np.asarray(err, dtype=float)
+    n = err.shape[1]
+    worst = np.maximum(err.max(axis=2), -err.min(axis=2))  # |error|, no temporary
+    mean = _sums(err) / n
+    dev = err - mean[:, None, :]
+    np.square(dev, out=dev)
+    return worst, mean.T, _sums(dev).T
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
