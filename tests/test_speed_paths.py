@@ -180,7 +180,7 @@ def test_the_correction_is_numpys_parameter_by_parameter_bit_for_bit(shape):
     got = e.copy()
     assert subtract_correction(got, theta, apply) is got
     np.testing.assert_array_equal(got, want)
-    with pytest.raises(ValueError, match="C-contiguous"):
+    with pytest.raises(ValueError, match="^e must be a C-contiguous float64 array$"):
         subtract_correction(e[:, ::2], theta[::2], apply)
 
 
