@@ -8,6 +8,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from scipy import stats
+from test_moments import KINDS as MOMENT_KINDS
+from test_moments import truncnormal
 
 import tolalloc
 from tolalloc.analysis.sampling import InputSpace, space_for
@@ -17,27 +19,10 @@ ARCSEC = np.pi / 648000
 TINY = 2.0**-53  # numpy's random() returns multiples of this: its smallest nonzero draw
 
 
-def truncnormal(lo, hi, mean, sigma):
-    return stats.truncnorm((lo - mean) / sigma, (hi - mean) / sigma, loc=mean, scale=sigma)
-
-
-# (study entry, scipy reference): shift moves the process; only truncnormal is cut.
-KINDS = {
-    "normal": ("10", stats.norm(0, 10 / 3)),
-    "normal_shifted": ("{ band = [-10, 25], shift = 2 }", stats.norm(9.5, 17.5 / 3)),
-    "uniform_shifted": (
-        '{ band = [-10, 25], shift = 2, distribution = "uniform" }',
-        stats.uniform(-8, 35),
-    ),
-    "triangular_shifted": (
-        '{ band = [-10, 25], shift = -3, distribution = "triangular" }',
-        stats.triang(0.5, loc=-13, scale=35),
-    ),
-    "truncnormal": ('{ band = 10, distribution = "truncnormal" }', truncnormal(-10, 10, 0, 10 / 3)),
-    "truncnormal_shifted": (
-        '{ band = [-10, 25], shift = 2, distribution = "truncnormal" }',
-        truncnormal(-10, 25, 9.5, 17.5 / 3),
-    ),
+# test_moments' kinds (shift moves the process; only truncnormal is cut), and two more:
+# a bare number as the entry, and a shifted truncnormal at coverage 2.
+KINDS = MOMENT_KINDS | {
+    "normal_number": ("10", stats.norm(0, 10 / 3)),
     "truncnormal_coverage2": (
         '{ band = 10, shift = 6, distribution = "truncnormal", coverage = 2 }',
         truncnormal(-10, 10, 6, 5),

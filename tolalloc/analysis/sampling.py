@@ -130,8 +130,7 @@ class InputSpace:
         if not tol.random:
             return np.full(n, tol.centre)
         if tol.profile == "polynomial":
-            shape = 2.0 * u[:, col + 1 : col + 1 + tol.degree].T - 1.0
-            return scaled_legendre(shape, tol.half_width * u[:, col], tol.centre)
+            return _scaled_curves([(0, col, tol)], u)[0]
         if tol.profile == "periodic":
             return tol.half_width * u[:, col], 2.0 * np.pi * u[:, col + 1]
         raise AssertionError(f"{tol.name}: a distribution is drawn in its group")  # see map

@@ -253,15 +253,8 @@ class ErrorModel:
             ``np.stack(camera.to_pixels(*image_error(...)))``, built in one array
             (the profile kernel writes into it) and scaled in place.
         """
-        if isinstance(rail, RailProfiles):
-            x_ideal, y_ideal = self._ideal_image(points)
-            n, m = np.atleast_2d(errors).shape[0], len(x_ideal[0])
-            out = np.empty((2, n, m))
-            ex, ey = self._profile_kernel(errors, points, rail, x_ideal[0], y_ideal[0], out)
-        else:
-            ex, ey = self.image_error(errors, points, rail)
-            out = np.empty((2, *np.shape(ex)))
-        return self.camera.to_pixels(ex, ey, out=out)
+        out = self.image_error_array(errors, points, rail)
+        return self.camera.to_pixels(out[0], out[1], out=out)
 
     def jacobian(self, points):
         """First-order sensitivities of image error at zero error.
