@@ -323,3 +323,24 @@ def test_kernel_interpolation_is_numpy_interp_to_the_bit():
     x = np.concatenate([rng.uniform(-5.0, 9.0, 500), xp, np.nextafter(xp, np.inf)])
     got = np.array([kernels._interp(v, xp, fp) for v in x])
     np.testing.assert_array_equal(got, np.interp(x, xp, fp))
+
+
+def test_the_table_lookup_keeps_numpys_bits_under_the_kernels_fused_multiply_add():
+    """The profile kernel compiles with ``fastmath={"contract"}``, which numba hands on to
+    the helpers it calls; the lookup opts out, or a fused ``slope * dx + f`` rounds once."""
+    import numba
+
+    from tolalloc.model import kernels
+
+    @numba.njit(fastmath={"contract"})
+    def lookup(x, xp, fp):  # called as the kernel calls it
+        out = np.empty_like(x)
+        for j in range(x.shape[0]):
+            out[j] = kernels._interp_slope(x[j], xp, fp)[0]
+        return out
+
+    rng = np.random.default_rng(17)
+    xp = np.sort(rng.uniform(-3.0, 7.0, 9))
+    fp = rng.normal(size=9) / 3.0
+    x = np.concatenate([rng.uniform(-5.0, 9.0, 2000), xp, np.nextafter(xp, np.inf)])
+    np.testing.assert_array_equal(lookup(x, xp, fp), np.interp(x, xp, fp))

@@ -12,7 +12,8 @@
 - ``sampling_per_s``: machines per second drawn from the bands (distributions
   and rail profiles scaled into their bands), one 2048-machine block at a time;
 - ``ratio_profiles_exact``: the profile path's rate over the closed form's on the same
-  machines, timed alternately (target >= 0.25);
+  machines, timed alternately in a child process whose allocator reuses freed memory
+  (target >= 0.25);
 - ``compile_s``: the first ``simulate`` in a clean numba cache minus the same warm (target < 8);
 - ``allocate_s``, ``allocate_cpk133_s``: warm wall times of the default allocation and of one
   at 99.9937 % yield (Cpk 1.33) at 2 px (target < 60), each with its status;
@@ -174,15 +175,41 @@ def _child(args):
     return wall, max(peak, before) / 1024.0, proc.stdout
 
 
-def profile_vs_exact(study: Study, quick: bool) -> dict:
+#: The allocator of the ratio's child process keeps freed arrays up to 32 MB for reuse
+#: (glibc's largest mmap threshold) instead of mapping fresh pages for each: a fresh
+#: mapping's page faults cost the closed form more than its arithmetic, so whether a run
+#: paid them (it depended on what had run before in the process) swung the ratio 2x.
+STEADY_MALLOC = {"MALLOC_MMAP_THRESHOLD_": str(2**25), "MALLOC_TRIM_THRESHOLD_": str(2**26)}
+
+
+def profile_vs_exact(study_path: Path, quick: bool) -> dict:
     """The profile path against the closed form on the same machines, timed alternately.
 
-    10^4 machines drawn from the study's bands (rail profiles included) over its
-    field; the closed form gets the same error vectors with the rail held
-    constant. The best of each is kept, so drift in this machine's speed hits both.
+    In a child process whose allocator reuses freed memory (:data:`STEADY_MALLOC`),
+    as a long run's blocks do: both kernels at their steady speed, whatever ran before.
     """
+    code = (
+        "import json, sys; from tolalloc import bench; "
+        "print(json.dumps(bench._profile_vs_exact(sys.argv[1], sys.argv[2] == '1')))"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(study_path), "1" if quick else "0"],
+        capture_output=True,
+        text=True,
+        env=dict(os.environ, **STEADY_MALLOC),
+    )
+    if proc.returncode != 0:
+        raise RuntimeError(proc.stderr)
+    return json.loads(proc.stdout)
+
+
+def _profile_vs_exact(study_path: str, quick: bool) -> dict:
+    """10^4 machines drawn from the study's bands (rail profiles included) over its
+    field; the closed form gets the same error vectors with the rail held
+    constant. The best of each is kept, so drift in this machine's speed hits both."""
     from tolalloc.analysis.sampling import space_for
 
+    study = load_study(Path(study_path))
     P, model = study.field_mm, study.model
     n = 10_000
     space = space_for(study)
@@ -365,7 +392,7 @@ def run(quick: bool = False, study_path: Path = PAPER) -> dict:
     out = {"quick": quick, "study": str(study_path), "field_points": len(study.field_mm)}
     out |= model_rates(study, quick)
     out |= profile_rates(study)
-    out |= profile_vs_exact(study, quick)
+    out |= profile_vs_exact(study_path, quick)
     out |= calibrated_rates(quick)
     out["ratio_exact_loop"] = out["exact_per_s"] / out["loop_per_s"]
     out["ratio_exact_linear"] = out["exact_per_s"] / out["linear_per_s"]

@@ -202,8 +202,8 @@ def image_error(errors, chain, img):
 # Rows of the scratch of _profile_machine, a column per point (or per distinct anchor):
 # the point's B p, its rail position and anchor (its crossing on the error-free
 # machine), its solved crossing (rail position, NaN until solved, camera y and z), the
-# size of the terms of its camera x (see _newton), one periodic part's value and derivative
-# before they are added, the rail's six errors
+# size of the terms of its camera x (see _newton), a component's value and derivative
+# before a periodic part is added, the rail's six errors
 # and their derivatives along the rail, the three angles' sines and cosines, and each
 # periodic part's sin and cos of (k anchor + phase).
 _WX, _WY, _WZ, _Q, _ANCHOR, _QF, _YF, _ZF, _SIZE, _ACC, _ACCD = range(11)
@@ -254,7 +254,7 @@ def _sincos_mid(x):
     return s, c
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, fastmath=False)
 def _interp_slope(x, xp, fp):
     """``np.interp(x, xp, fp)`` for one ``x``, with numpy's formula (same bits), and its slope.
 
@@ -277,7 +277,7 @@ def _interp_slope(x, xp, fp):
     return slope * (x - xp[lo]) + fp[lo], slope
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, fastmath=False)
 def _interp(x, xp, fp):
     """``np.interp(x, xp, fp)`` for one ``x`` (see :func:`_interp_slope`)."""
     return _interp_slope(x, xp, fp)[0]
@@ -289,7 +289,7 @@ def _fill(W, row, value):
         W[row, j] = value
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _horner4(W, k, sa, sb, c0, c1, c2, c3, fresh):
     """Four Horner steps of component ``k``'s series in ``s = sa q + sb`` and of its
     q-derivative: ``p = p s^4 + c3 s^3 + ... + c0`` (``p = 0`` if ``fresh``)."""
@@ -316,7 +316,7 @@ def _at(c, i, k, d, length):
     return c[i, k, d] if d < length else 0.0
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _series(W, k, c, i, length, sa, sb):
     """Component ``k`` and its derivative from machine ``i``'s merged power series in
     ``s = sa q + sb``, coefficients ``c[i, k, :length]``, constant first.
@@ -332,7 +332,7 @@ def _series(W, k, c, i, length, sa, sb):
         _horner4(W, k, sa, sb, c0, c1, c2, c3, ch == chunks - 1)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _periodic(W, k, amplitude, wavenumber, phase, part):
     """Add ``amplitude sin(k q + phase)`` and its derivative to component ``k``.
 
@@ -341,7 +341,7 @@ def _periodic(W, k, amplitude, wavenumber, phase, part):
     ``x = k (q - anchor)`` small, whose sine and cosine are series; a point whose
     ``x`` exceeds :data:`MID_ANGLE` takes the library functions instead.
     """
-    rs, rc = _PER + 2 * part, _PER + 2 * part + 1
+    rs, rc, v, d = _PER + 2 * part, _PER + 2 * part + 1, _VALS + k, _DERS + k
     slope = amplitude * wavenumber
     far = False
     for j in range(W.shape[1]):
@@ -349,16 +349,16 @@ def _periodic(W, k, amplitude, wavenumber, phase, part):
         far |= abs(x) > MID_ANGLE
         sx, cx = _sincos_mid(x)
         st, ct = W[rs, j], W[rc, j]
-        W[_ACC, j] = amplitude * (st * cx + ct * sx)
-        W[_ACCD, j] = slope * (ct * cx - st * sx)
+        value, derivative = W[v, j], W[d, j]
+        W[_ACC, j], W[_ACCD, j] = value, derivative  # kept for a far point's sum
+        W[v, j] = value + amplitude * (st * cx + ct * sx)
+        W[d, j] = derivative + slope * (ct * cx - st * sx)
     if far:
         for j in range(W.shape[1]):
             if abs(wavenumber * (W[_Q, j] - W[_ANCHOR, j])) > MID_ANGLE:
                 t = wavenumber * W[_Q, j] + phase
-                W[_ACC, j], W[_ACCD, j] = amplitude * np.sin(t), slope * np.cos(t)
-    for j in range(W.shape[1]):
-        W[_VALS + k, j] += W[_ACC, j]
-        W[_DERS + k, j] += W[_ACCD, j]
+                W[v, j] = W[_ACC, j] + amplitude * np.sin(t)
+                W[d, j] = W[_ACCD, j] + slope * np.cos(t)
 
 
 @nb.njit(cache=True, nogil=True)
@@ -370,7 +370,7 @@ def _table(W, k, xp, fp):
         W[_DERS + k, j] += slope
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _angles(W, k):
     """Sines and cosines of rail angle ``k`` at every point, by series where it is small."""
     far = False
@@ -385,7 +385,7 @@ def _angles(W, k):
                 W[_SIN + k, j], W[_COS + k, j] = np.sin(a), np.cos(a)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _evaluate(W, i, rail, other, full):
     """Machine ``i``'s rail errors, their derivatives and the angles' sines and cosines at
     the rail positions ``W[_Q]``.
@@ -454,7 +454,7 @@ def _rail_vector(W, j, q, camera_side):
     return x, y, z, dx + W[_DERS, j] + 1.0, dy + W[_DERS + 1, j], dz + W[_DERS + 2, j]
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     """One Newton step, with the exact derivative, of every unsolved point's crossing.
 
@@ -501,7 +501,7 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     return remaining
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W, w8, ox, oy):
     """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
 
@@ -553,7 +553,7 @@ def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W
         oy[j] = f * u * (1.0 + k1 * u * u) - y_ideal[j]
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
 def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, out_y):
     """Exact image error of machines ``start ... stop - 1`` with rail errors along the travel.
 
@@ -561,7 +561,10 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
     (:func:`_profile_machine`); each point stops once solved, so its numbers are
     the same whatever the batch or the other points. Serial and free of the GIL:
     callers run ranges of machines in threads (a ``parallel=True`` loop would add
-    seconds of compilation).
+    seconds of compilation). ``fastmath={"contract"}`` lets a product and a sum fuse
+    into one rounding (FMA); numba hands the flag on to every helper this calls, and
+    the table lookup opts out to keep numpy's bits. The helpers are inlined: a call
+    that passes the rail's bundle costs more than a short loop.
 
     Parameters
     ----------
