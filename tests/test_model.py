@@ -344,3 +344,15 @@ def test_the_table_lookup_keeps_numpys_bits_under_the_kernels_fused_multiply_add
     fp = rng.normal(size=9) / 3.0
     x = np.concatenate([rng.uniform(-5.0, 9.0, 2000), xp, np.nextafter(xp, np.inf)])
     np.testing.assert_array_equal(lookup(x, xp, fp), np.interp(x, xp, fp))
+
+
+def test_the_profile_path_refuses_errors_that_do_not_fit_its_rail(paper):
+    """The kernel reads rows and columns unchecked: the model checks the shapes first."""
+    from tolalloc.analysis.sampling import space_for
+
+    space = space_for(paper)
+    machines = space.map(np.random.default_rng(5).random((5, space.dimension)))
+    P = paper.field_mm
+    for bad in (machines.errors[:, :-1], machines.errors[:4], machines.errors[:, :, None]):
+        with pytest.raises(ValueError, match=r"errors must be \(5, 36\)"):
+            paper.model.image_error(bad, P, machines.rail)

@@ -154,17 +154,25 @@ class ErrorModel:
     def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal, out=None):
         from tolalloc.model import kernels
 
-        errors = np.array(errors, dtype=float, ndmin=2)
+        errors = np.atleast_2d(np.asarray(errors, dtype=float))
+        if errors.ndim != 2 or errors.shape[1] != len(self.sources) or len(errors) != rail.n:
+            raise ValueError(
+                f"errors must be ({rail.n}, {len(self.sources)}) for this rail and chain,"
+                f" got {errors.shape}"
+            )
         cols = self._rail_columns
-        packed = rail.packed(extra=errors[:, cols])
-        errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
         n, m = errors.shape[0], len(imaging.px)
         out_x, out_y = (np.empty((n, m)), np.empty((n, m))) if out is None else out
 
         def rows(bounds):
+            # Each range packs its own rail and copies its own errors, in its thread.
+            a, b = bounds
+            e = np.array(errors[a:b])
+            packed = rail.rows(a, b).packed(extra=e[:, cols])
+            e[:, cols] = 0.0  # the rail's errors travel separately, point by point
             kernels.profile_image_error(
-                errors, frames, imaging, packed, MAX_PASSES, *bounds, out_x, out_y
+                e, frames, imaging, packed, MAX_PASSES, 0, b - a, out_x[a:b], out_y[a:b]
             )
 
         # Contiguous ranges of machines in threads (the kernel releases the GIL);
