@@ -1,8 +1,7 @@
 """The faster paths give the numbers of the plain ones: the fold against
 numpy's reductions, the surrogate over a few rows against the full problem, the
 shared inverse CDF against scipy per source, the kept ideal image against a
-fresh model, block threads that do not split their kernels again, and a range of a
-rail's machines against the whole rail."""
+fresh model, and block threads that do not split their kernels again."""
 
 from __future__ import annotations
 
@@ -194,29 +193,3 @@ def test_image_error_array_is_the_stacked_image_error(paper):
         np.testing.assert_array_equal(
             got, np.stack(paper.model.image_error(machines.errors, P, rail))
         )
-
-
-def test_a_range_of_the_rail_is_the_rail_of_those_machines():
-    """``RailProfiles.rows`` (each thread packs its own machines): the same values and packing."""
-    from tolalloc.model.profiles import RailProfiles
-
-    rng = np.random.default_rng(21)
-    n = 12
-    rail = RailProfiles(n, (-150.0, 150.0))
-    rail.add_polynomial(1, rng.normal(size=(6, n)) * 1e-3)
-    rail.add_periodic(0, rng.uniform(1e-3, 5e-3, n), rng.uniform(0, 6, n), 10.0)
-    rail.add_table(4, [-150.0, 0.0, 150.0], [1e-5, -2e-5, 3e-5])
-    rail.add_constant(3, rng.normal(size=n) * 1e-5)
-    extra = rng.normal(size=(n, 6)) * 1e-4
-    q = rng.uniform(-150.0, 150.0, (n, 5))
-    part = rail.rows(3, 9)
-    assert part.n == 6 and rail.rows(0, n) is rail and rail.rows(0, 5).n == 5
-    for whole, some in zip(rail(q, extra), part(q[3:9], extra[3:9]), strict=True):
-        np.testing.assert_array_equal(
-            np.broadcast_to(whole, (n, 5))[3:9], np.broadcast_to(some, (6, 5))
-        )
-    full, mine = rail.packed(extra=extra), part.packed(extra=extra[3:9])
-    for name in ("constant", "coef", "poly", "curvature"):
-        np.testing.assert_array_equal(getattr(full, name)[3:9], getattr(mine, name))
-    for name in ("kinds", "components", "table_x", "table_y", "poly_degree"):
-        np.testing.assert_array_equal(getattr(full, name), getattr(mine, name))

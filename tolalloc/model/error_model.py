@@ -161,18 +161,16 @@ class ErrorModel:
                 f" got {errors.shape}"
             )
         cols = self._rail_columns
+        packed = rail.packed(extra=errors[:, cols])
+        errors = errors.copy()
+        errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
         n, m = errors.shape[0], len(imaging.px)
         out_x, out_y = (np.empty((n, m)), np.empty((n, m))) if out is None else out
 
         def rows(bounds):
-            # Each range packs its own rail and copies its own errors, in its thread.
-            a, b = bounds
-            e = np.array(errors[a:b])
-            packed = rail.rows(a, b).packed(extra=e[:, cols])
-            e[:, cols] = 0.0  # the rail's errors travel separately, point by point
             kernels.profile_image_error(
-                e, frames, imaging, packed, MAX_PASSES, 0, b - a, out_x[a:b], out_y[a:b]
+                errors, frames, imaging, packed, MAX_PASSES, *bounds, out_x, out_y
             )
 
         # Contiguous ranges of machines in threads (the kernel releases the GIL);

@@ -44,21 +44,6 @@ class RailProfiles:
     def add_table(self, component: int, position_mm, values):
         self.parts.append(("table", component, (np.asarray(position_mm), np.asarray(values))))
 
-    def rows(self, start: int, stop: int) -> RailProfiles:
-        """The rail of machines ``start ... stop - 1`` (views of this one's arrays)."""
-        if start == 0 and stop == self.n:
-            return self
-        out = RailProfiles(stop - start, (self.lo, self.hi))
-        out.constant = self.constant[start:stop]
-        for kind, component, data in self.parts:
-            if kind == "poly":
-                data = (data[0][:, start:stop],)
-            elif kind == "periodic":
-                a, p = (np.broadcast_to(v, (self.n,))[start:stop] for v in data[:2])
-                data = (a, p, data[2])
-            out.parts.append((kind, component, data))
-        return out
-
     @property
     def varies(self) -> bool:
         return bool(self.parts)
