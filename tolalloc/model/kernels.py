@@ -134,7 +134,8 @@ def _split(e, offsets, n_object, rail, w):
     """
     J = offsets.shape[0] - 1
     op, oq, cp_, cq, E, tmp, A, B = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
-    _branch(e, offsets, 0, n_object, rail, op, oq, E, tmp)
+    origin = np.int64(0)  # not the literal 0, for which numba would compile _branch again
+    _branch(e, offsets, origin, n_object, rail, op, oq, E, tmp)
     _branch(e, offsets, n_object, J, rail, cp_, cq, E, tmp)
     if rail < n_object:
         _invert(cp_, A)
