@@ -154,7 +154,7 @@ class ErrorModel:
     def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal, out=None):
         from tolalloc.model import kernels
 
-        errors = np.atleast_2d(np.asarray(errors, dtype=float))
+        errors = np.array(errors, dtype=float, ndmin=2)  # a copy: the rail's columns are zeroed
         if errors.ndim != 2 or errors.shape[1] != len(self.sources) or len(errors) != rail.n:
             raise ValueError(
                 f"errors must be ({rail.n}, {len(self.sources)}) for this rail and chain,"
@@ -162,7 +162,6 @@ class ErrorModel:
             )
         cols = self._rail_columns
         packed = rail.packed(extra=errors[:, cols])
-        errors = errors.copy()
         errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
         n, m = errors.shape[0], len(imaging.px)

@@ -200,7 +200,7 @@ def image_error(errors, chain, img):
     return out_x, out_y
 
 
-# Rows of the scratch of _profile_machine, a column per point (or per distinct anchor):
+# Rows of the scratch of _profile_machine, a column per point:
 # the point's B p, its rail position and anchor (its crossing on the error-free
 # machine), its solved crossing (rail position, NaN until solved, camera y and z), the
 # size of the terms of its camera x (see _newton), a component's value and derivative
