@@ -356,3 +356,31 @@ def test_the_profile_path_refuses_errors_that_do_not_fit_its_rail(paper):
     for bad in (machines.errors[:, :-1], machines.errors[:4], machines.errors[:, :, None]):
         with pytest.raises(ValueError, match=r"errors must be \(5, 36\)"):
             paper.model.image_error(bad, P, machines.rail)
+
+
+def test_the_profile_path_takes_one_machine_as_a_vector_and_any_count_in_threads(paper):
+    """One machine's errors as a 1-D vector, and 100 machines (between one and two threads'
+    worth) split over two threads: the numbers of each machine computed alone."""
+    import numba
+
+    from tolalloc.analysis.sampling import space_for
+
+    space = space_for(paper)
+    u = np.random.default_rng(8).random((100, space.dimension))
+    machines = space.map(u)
+    P = paper.field_mm
+    one = space.map(u[:1])
+    vector = paper.model.image_error(one.errors[0], P, one.rail)
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        both = paper.model.image_error(machines.errors, P, machines.rail)
+    finally:
+        numba.set_num_threads(before)
+    for i in (0, 37, 63, 64, 99):
+        alone = space.map(u[i : i + 1])
+        single = paper.model.image_error(alone.errors, P, alone.rail)
+        for a, b in zip(both, single, strict=True):
+            np.testing.assert_array_equal(a[i : i + 1], b)
+    for a, b in zip(vector, paper.model.image_error(one.errors, P, one.rail), strict=True):
+        np.testing.assert_array_equal(a, b)
