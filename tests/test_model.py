@@ -384,3 +384,61 @@ def test_the_profile_path_takes_one_machine_as_a_vector_and_any_count_in_threads
             np.testing.assert_array_equal(a[i : i + 1], b)
     for a, b in zip(vector, paper.model.image_error(one.errors, P, one.rail), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_every_helper_the_kernels_call_sets_what_numba_would_hand_down():
+    """numba compiles a helper that leaves ``fastmath`` or ``error_model`` unset with its
+    first caller's, and serves that version to every later caller (from the cache too):
+    each helper compiled on its own sets both. Inlined helpers compile as their caller."""
+    import numba
+
+    from tolalloc.model import kernels
+
+    entries = {"image_error", "profile_image_error"}  # called from Python only
+    helpers = {
+        name: obj.targetoptions
+        for name, obj in vars(kernels).items()
+        if isinstance(obj, numba.core.registry.CPUDispatcher) and name not in entries
+    }
+    compiled_alone = [n for n, o in helpers.items() if o.get("inline", "never") != "always"]
+    assert {"_split", "_joint", "_profile_machine", "_interp_slope"} <= set(compiled_alone)
+    for name in compiled_alone:
+        assert {"fastmath", "error_model"} <= set(helpers[name]), name
+
+
+_COMPILE_ORDER = """
+import sys
+import numpy as np
+from tolalloc.analysis.sampling import space_for
+from tolalloc.study.loader import load_study
+study = load_study(sys.argv[1])
+space = space_for(study)
+machines = space.map(np.random.default_rng(5).random((64, space.dimension)))
+if sys.argv[2] == "closed form first":
+    study.model.image_error(machines.errors[:3], study.field_mm)
+x, y = study.model.image_error(machines.errors, study.field_mm, machines.rail)
+np.save(sys.argv[3], np.stack([x, y]))
+"""
+
+
+def test_the_profile_paths_bits_do_not_depend_on_which_kernel_compiled_first(tmp_path):
+    """In a fresh numba cache, the closed form compiled before the profile path or not:
+    the same bits (they differed by 3e-14 mm when the chain's helpers inherited the
+    profile kernel's fused multiply-add only if it compiled them first)."""
+    import os
+    import subprocess
+    import sys
+
+    from conftest import PAPER
+
+    script = tmp_path / "order.py"
+    script.write_text(_COMPILE_ORDER)
+    results = []
+    for k, order in enumerate(("profile path first", "closed form first")):
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / f"cache{k}"))
+        out = tmp_path / f"{k}.npy"
+        subprocess.run(
+            [sys.executable, str(script), str(PAPER), order, str(out)], env=env, check=True
+        )
+        results.append(np.load(out))
+    np.testing.assert_array_equal(results[0], results[1])

@@ -26,6 +26,14 @@ import numpy as np
 
 from tolalloc.model.kernel_inputs import SERIES_BOUND
 
+#: The options of every helper the kernels call, all of them set. numba hands a
+#: caller's ``fastmath`` and ``error_model`` on to a helper that leaves them unset,
+#: and a helper compiled first for one caller serves every caller after, from the
+#: cache too: the profile kernel's bits depended on which kernel a process had run
+#: first. ``_nrt=False``: the helpers allocate nothing, and counting references to
+#: the views they take cost the profile kernel about 1 us a machine.
+_HELPER = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy", "_nrt": False}
+
 
 def threads() -> int:
     """Threads numba would use (``NUMBA_NUM_THREADS``, :func:`numba.set_num_threads`)."""
@@ -41,7 +49,7 @@ def use_one_thread() -> None:
     nb.set_num_threads(1)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**_HELPER)
 def _joint(e, o, out):
     """``out = Trans(o + delta) @ Rz @ Ry @ Rx`` for a joint's errors ``e`` (6,)."""
     c0, s0, c1, s1, c2, s2 = (
@@ -66,7 +74,7 @@ def _joint(e, o, out):
         out[r, 3] = o[r] + e[r]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**_HELPER)
 def _compose(A, B, tmp):
     """``A = A @ B`` for affine 3x4 blocks (last rows implied)."""
     for r in range(3):
@@ -76,7 +84,7 @@ def _compose(A, B, tmp):
     _copy(tmp, A)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**_HELPER)
 def _copy(src, dst):
     """``dst[...] = src`` for 3x4 blocks, by loops (slice assignment compiles slowly)."""
     for r in range(3):
@@ -84,7 +92,7 @@ def _copy(src, dst):
             dst[r, k] = src[r, k]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**_HELPER)
 def _invert(A, out):
     for r in range(3):
         for k in range(3):
@@ -92,14 +100,14 @@ def _invert(A, out):
         out[r, 3] = -(A[0, r] * A[0, 3] + A[1, r] * A[1, 3] + A[2, r] * A[2, 3])
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**_HELPER)
 def _identity(A):
     for r in range(3):
         for k in range(4):
             A[r, k] = 1.0 if r == k else 0.0
 
 
-@nb.njit(cache=True)
+@nb.njit(**_HELPER)
 def _branch(e, offsets, start, stop, rail, pre, post, E, tmp):
     """``pre`` and ``post`` of a branch around the rail translation (see chain.py).
 
@@ -123,7 +131,7 @@ def _branch(e, offsets, start, stop, rail, pre, post, E, tmp):
             _compose(post if after else pre, E, tmp)
 
 
-@nb.njit(cache=True)
+@nb.njit(**_HELPER)
 def _split(e, offsets, n_object, rail, w):
     """The object-to-camera map of one machine around the rail, into ``w[6]``, ``w[7]``.
 
@@ -147,7 +155,7 @@ def _split(e, offsets, n_object, rail, w):
         _compose(B, op, tmp)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(**_HELPER)
 def _points(M, d0, d1, d2, img, out_x, out_y):
     """The crossing and projection of every point for one machine (1-D rows).
 
@@ -255,7 +263,7 @@ def _sincos_mid(x):
     return s, c
 
 
-@nb.njit(cache=True, nogil=True, fastmath=False)
+@nb.njit(**_HELPER)
 def _interp_slope(x, xp, fp):
     """``np.interp(x, xp, fp)`` for one ``x``, with numpy's formula (same bits), and its slope.
 
@@ -278,13 +286,13 @@ def _interp_slope(x, xp, fp):
     return slope * (x - xp[lo]) + fp[lo], slope
 
 
-@nb.njit(cache=True, nogil=True, fastmath=False)
+@nb.njit(**_HELPER)
 def _interp(x, xp, fp):
     """``np.interp(x, xp, fp)`` for one ``x`` (see :func:`_interp_slope`)."""
     return _interp_slope(x, xp, fp)[0]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**_HELPER)
 def _fill(W, row, value):
     for j in range(W.shape[1]):
         W[row, j] = value
@@ -362,7 +370,7 @@ def _periodic(W, k, amplitude, wavenumber, phase, part):
                 W[d, j] = W[_ACCD, j] + slope * np.cos(t)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**_HELPER)
 def _table(W, k, xp, fp):
     """Add the table ``xp, fp`` (linear between entries) and its slope to component ``k``."""
     for j in range(W.shape[1]):
@@ -502,7 +510,7 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     return remaining
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@nb.njit(**{**_HELPER, "fastmath": {"contract"}})
 def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W, w8, ox, oy):
     """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
 
@@ -515,6 +523,10 @@ def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W
     cosines of the periodic parts' ``k anchor``, ``other`` (6,) flags the components
     with a periodic part or a table, ``|s| <= rho`` is where the curvature bound
     holds; ``W`` (``_PER + 2 P``, m) and ``w8`` (8, 3, 4) are scratch.
+
+    ``fastmath={"contract"}`` lets a product and a sum fuse into one rounding (FMA)
+    in the helpers inlined here; the table lookup and the chain, compiled on their
+    own, keep plain roundings (the chain's are the closed form's).
     """
     px, py, m, P = img.px, img.py, img.px.shape[0], rail.kinds.shape[0]
     _split(e, chain.offsets, chain.n_object, chain.rail, w8)
@@ -554,7 +566,7 @@ def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W
         oy[j] = f * u * (1.0 + k1 * u * u) - y_ideal[j]
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", fastmath={"contract"})
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, out_y):
     """Exact image error of machines ``start ... stop - 1`` with rail errors along the travel.
 
@@ -562,10 +574,8 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
     (:func:`_profile_machine`); each point stops once solved, so its numbers are
     the same whatever the batch or the other points. Serial and free of the GIL:
     callers run ranges of machines in threads (a ``parallel=True`` loop would add
-    seconds of compilation). ``fastmath={"contract"}`` lets a product and a sum fuse
-    into one rounding (FMA); numba hands the flag on to every helper this calls, and
-    the table lookup opts out to keep numpy's bits. The helpers are inlined: a call
-    that passes the rail's bundle costs more than a short loop.
+    seconds of compilation). The per-pass helpers are inlined into the machine's
+    function: a call that passes the rail's bundle costs more than a short loop.
 
     Parameters
     ----------

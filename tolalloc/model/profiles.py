@@ -113,7 +113,7 @@ class RailProfiles:
         ints = [np.array(v, dtype=np.int64) for v in (kinds, comps, starts, lens, tstart, tlen)]
         constant = self.constant if extra is None else self.constant + extra
         sa, sb = self.s_map()
-        poly, degree = self._merged_series(constant)
+        terms, degree = self._merged_series(constant)
         return PackedRail(
             constant=np.ascontiguousarray(constant, dtype=float),
             kinds=ints[0],
@@ -128,12 +128,12 @@ class RailProfiles:
             table_len=ints[5],
             s_scale=float(sa),
             s_offset=float(sb),
-            poly=poly,
+            poly=np.ascontiguousarray(terms.transpose(2, 0, 1)),
             poly_degree=degree,
-            curvature=self._curvature(poly, degree, constant),
+            curvature=self._curvature(terms, degree, constant),
         )
 
-    def _curvature(self, poly, degree, constant):
+    def _curvature(self, terms, degree, constant):
         """``(n, 2)``: ``a, b`` with ``a size + b >= |v''|``, ``v`` a point's camera-side vector.
 
         ``v`` is ``R(eps) w + delta + q x`` (object rides) or ``R(eps)^T (w - delta - q x)``
@@ -141,21 +141,22 @@ class RailProfiles:
         + (sum |eps'|)^2)``, and the rest adds ``2 sum |eps'| (sum |delta'| + 1) + sum
         |delta''|``; ``size`` bounds ``|w| + |q|`` and ``sum |delta|`` is added to it.
         Each sum is of per-part bounds over ``|s| <= SERIES_BOUND + S_MARGIN``: a series'
-        from its absolute coefficients, a sine's from its amplitude; a table's slope
-        jumps, so any table makes the bound infinite. Summed term by term in a fixed
-        order, so that a machine's bound does not depend on the others.
+        from its absolute coefficients (``terms``, see :meth:`_merged_series`), a sine's
+        from its amplitude; a table's slope jumps, so any table makes the bound infinite.
+        Summed term by term in a fixed order, so that a machine's bound does not depend
+        on the others.
         """
         sa, rho = self.s_map()[0], SERIES_BOUND + S_MARGIN
         d0, d1, d2, e1, e2 = (np.zeros(self.n) for _ in range(5))
         for k in range(6):
-            m0, m1, m2 = np.abs(constant[:, k]), np.zeros(self.n), np.zeros(self.n)
+            m0, m1, m2 = np.abs(constant[:, k]), 0.0, 0.0
             if degree[k] >= 0:
-                m0 = np.zeros(self.n)
+                m0, m1, m2 = np.zeros(self.n), np.zeros(self.n), np.zeros(self.n)
                 for d in range(degree[k] + 1):
-                    c = np.abs(poly[:, k, d])
-                    m0 = m0 + c * rho**d
-                    m1 = m1 + c * (d * rho ** max(d - 1, 0) * sa)
-                    m2 = m2 + c * (d * (d - 1) * rho ** max(d - 2, 0) * sa * sa)
+                    c = np.abs(terms[k, d])
+                    m0 += c * rho**d
+                    m1 += c * (d * rho ** max(d - 1, 0) * sa)
+                    m2 += c * (d * (d - 1) * rho ** max(d - 2, 0) * sa * sa)
             if k < 3:
                 d0, d1, d2 = d0 + m0, d1 + m1, d2 + m2
             else:
@@ -173,22 +174,24 @@ class RailProfiles:
         return np.column_stack([a, d0 * a + 2.0 * e1 * (d1 + 1.0) + d2])
 
     def _merged_series(self, constant):
-        """Per machine and component, its series parts summed and its constant added.
+        """Per component and power, its series parts summed over machines, the
+        component's constant added: ``terms`` (6, D + 1, n), and the degrees (6,),
+        -1 for a component without a series.
 
-        Returns ``poly`` (n, 6, D + 1) and the degrees (6,), -1 for a component
-        without a series (see :class:`~tolalloc.model.kernel_inputs.PackedRail`).
+        Machines last, so that each sum runs over contiguous rows; ``poly`` of
+        :class:`~tolalloc.model.kernel_inputs.PackedRail` is its transpose.
         """
         degree = np.full(6, -1, dtype=np.int64)
         for kind, component, data in self.parts:
             if kind == "poly":
                 degree[component] = max(degree[component], len(data[0]) - 1)
-        poly = np.zeros((self.n, 6, max(int(degree.max()), 0) + 1))
+        terms = np.zeros((6, max(int(degree.max()), 0) + 1, self.n))
         for kind, component, data in self.parts:
             if kind == "poly":
-                poly[:, component, : len(data[0])] += data[0].T
-        has = degree >= 0
-        poly[:, has, 0] += constant[:, has]
-        return poly, degree
+                terms[component, : len(data[0])] += data[0]
+        for k in np.flatnonzero(degree >= 0):
+            terms[k, 0] += constant[:, k]
+        return terms, degree
 
 
 def scaled_legendre(shape_coefficients, amplitude, centre):
