@@ -368,6 +368,51 @@ def test_target_noise_covariance_is_sigma2_B_AtA_inv_Bt(with_tolerances):
     assert np.all((ratio > lo) & (ratio < hi)), (ratio.min(), ratio.max())
 
 
+def test_the_fits_noise_share_drawn_from_p_normals_has_the_closed_forms_covariance(
+    with_tolerances,
+):
+    """A Monte Carlo block draws the target noise's share of each fit (p normals through
+    ``noise_factor``), not 2 mt feature errors: its factor against ``solve diag(sigma^2)
+    solve^T``, and the residual's variance and covariance on a perfect machine against
+    ``sigma^2 B (A^T A)^-1 B^T`` (the same closed form as the feature noise above)."""
+    study = with_tolerances("delta12x = 1\n")
+    # Scattered, off-centre: the fit's parameters correlate (a symmetric grid would make
+    # the factor diagonal, and a transposed factor would go unseen).
+    target = np.random.default_rng(12).uniform([-60.0, -90.0], [95.0, 40.0], (30, 2))
+    cal = Calibration("affine", 0, target, True, np.array([0.3, 0.2]))
+    fit = C.Correction(cal, study.model, study.field_mm)
+    sigma = np.array([0.3 * study.camera.scan_pitch_mm, 0.2 * study.camera.pixel_pitch_mm])
+    r = fit.noise_factor(sigma)
+    assert np.abs(np.triu(r, 1)).max() > 0.1 * np.abs(r).max()
+    weights = np.repeat(sigma**2, len(target))
+    cov = (fit.solve * weights) @ fit.solve.T
+    np.testing.assert_allclose(r.T @ r, cov, atol=1e-12 * np.abs(cov).max())
+    assert fit.noise_factor(sigma) is r  # kept: every block asks
+    assert fit.draw_fit_noise(np.zeros(2), np.random.default_rng(0), 5) is None
+
+    n = 40000
+    draws = fit.draw_fit_noise(sigma, np.random.default_rng(4), n)
+    assert draws.shape == (n, fit.solve.shape[0])
+    from tolalloc.analysis.sampling import Machines
+
+    machines = Machines(np.zeros((n, len(study.sources))), None)
+    res = C.calibrated_errors(study, fit, machines, fit_noise=draws)
+    A = monomials(ideal_image(study, target), 1)
+    B = monomials(ideal_image(study, study.field_mm), 1)
+    closed = B @ np.linalg.solve(A.T @ A, B.T)
+    m = len(study.field_mm)
+    alpha = 1e-4 / (2 * m)
+    lo, hi = stats.chi2.ppf([alpha / 2, 1 - alpha / 2], n - 1) / (n - 1)
+    ratio = res.var(axis=1, ddof=1) / (sigma[:, None] ** 2 * np.diag(closed)[None])
+    assert np.all((ratio > lo) & (ratio < hi)), (ratio.min(), ratio.max())
+    # Covariances between points too: the largest off-diagonal correlation, within 4.5 se.
+    for d in range(2):
+        got = np.corrcoef(res[d].T)
+        want = closed / np.sqrt(np.outer(np.diag(closed), np.diag(closed)))
+        assert np.abs(got - want).max() < 4.5 * (1 - want**2).max() / np.sqrt(n) + 1e-9
+    assert np.abs(np.corrcoef(res[0, :, 0], res[1, :, 0])[0, 1]) < 4.5 / np.sqrt(n)
+
+
 # ----------------------------------------------------------------- rail profiles
 
 
@@ -622,12 +667,10 @@ def test_inspection_errors_split_field_and_lengths(with_tolerances):
     rng = np.random.default_rng(1)
     machines = space.map(rng.random((50, space.dimension)))
     drift = C.drift_errors(study, cal, rng.random((50, 1)))
-    noise = (
-        rng.standard_normal((2, 50, len(cal.target_mm)))
-        * C.noise_sigma(cal, study.camera)[:, None, None]
-    )
     fit = C.Correction(cal, study.model, study.field_mm)
-    direct = C.calibrated_pixel_errors(study, fit, machines, drift, noise)
+    p = fit.solve.shape[0]
+    fit_noise = rng.standard_normal((50, p)) @ fit.noise_factor(C.noise_sigma(cal, study.camera))
+    direct = C.calibrated_pixel_errors(study, fit, machines, drift, fit_noise=fit_noise)
     np.testing.assert_allclose(px, direct, rtol=1e-9, atol=1e-12)
     assert np.abs(um).max() > 0
 

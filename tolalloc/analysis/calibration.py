@@ -154,6 +154,7 @@ class Correction:
 
     def __init__(self, cal: Calibration, model, points):
         self.calibration = cal
+        self._factors: dict = {}  # noise_factor per sigma
         #: Whether there is anything to fit (``none`` fits nothing and reads no target).
         self.fitted = cal.n_parameters > 0
         self.judged = ideal_geometry(model, points)
@@ -176,7 +177,7 @@ class Correction:
         mt, mf = len(self.target.points), len(self.judged.points)
         return (self.apply @ self.solve).reshape(2, mf, 2, mt)
 
-    def residual(self, e_target, e_judged) -> np.ndarray:
+    def residual(self, e_target, e_judged, fit_noise=None) -> np.ndarray:
         """Exact residual of a block of machines: ``e_F - G e_T``.
 
         Parameters
@@ -185,6 +186,9 @@ class Correction:
             Image errors at the target, model units (x object mm, y image mm).
         e_judged : ndarray, shape (2, n, mf)
             Image errors at the judged points, model units.
+        fit_noise : ndarray, shape (n, p), optional
+            The target noise's share of each machine's fitted parameters
+            (:meth:`draw_fit_noise`), added to the fit.
 
         Returns
         -------
@@ -193,6 +197,8 @@ class Correction:
         n, mt = e_target.shape[1:]
         stacked = np.moveaxis(e_target, 0, 1).reshape(n, 2 * mt)
         theta = stacked @ self.solve.T  # one least-squares fit per machine, all at once
+        if fit_noise is not None:
+            theta = theta + fit_noise
         correction = (theta @ self.apply.T).reshape(n, 2, -1)
         return e_judged - np.moveaxis(correction, 1, 0)
 
@@ -225,10 +231,34 @@ class Correction:
         mf = len(self.judged.points)
         if not self.fitted:
             return np.zeros((2, mf))
-        mt = len(self.target.points)
-        scaled = self.solve * np.repeat(np.asarray(sigma, float), mt)  # (p, 2 mt)
-        r = np.linalg.qr(scaled.T, mode="r")  # (p, p): r^T r = scaled scaled^T
-        return np.sum((self.apply @ r.T) ** 2, axis=1).reshape(2, mf)
+        return np.sum((self.apply @ self.noise_factor(sigma).T) ** 2, axis=1).reshape(2, mf)
+
+    def noise_factor(self, sigma) -> np.ndarray:
+        """``r`` (p, p) with ``r^T r = solve diag(sigma^2) solve^T``, the covariance of
+        the target noise's share of the fitted parameters.
+
+        From the QR of ``(solve diag(sigma))^T``: no product formed, non-negative by
+        construction. Kept per ``sigma``: every block of a run asks for it.
+        """
+        key = tuple(np.asarray(sigma, float).tolist())
+        if key not in self._factors:
+            mt = len(self.target.points)
+            scaled = self.solve * np.repeat(np.asarray(key), mt)  # (p, 2 mt)
+            self._factors[key] = np.linalg.qr(scaled.T, mode="r")
+        return self._factors[key]
+
+    def draw_fit_noise(self, sigma, rng: np.random.Generator, n: int):
+        """The target noise's share of ``n`` machines' fitted parameters, (n, p), or None.
+
+        The fit is linear in the target's errors, so independent feature noise of
+        ``sigma`` (2,) per direction enters each machine's parameters as a normal
+        vector of covariance ``solve diag(sigma^2) solve^T``: drawn as ``z r`` with
+        ``z`` standard normals (n, p) from ``rng`` (:meth:`noise_factor`). The same
+        distribution as ``solve`` applied to 2 mt feature draws, from p draws.
+        """
+        if not self.fitted or not np.any(np.asarray(sigma) > 0):
+            return None
+        return rng.standard_normal((n, self.solve.shape[0])) @ self.noise_factor(sigma)
 
 
 def noise_sigma(cal: Calibration, camera) -> np.ndarray:
@@ -527,7 +557,7 @@ def drift_errors(study, cal: Calibration, u) -> np.ndarray:
 
 
 def calibrated_errors(
-    study, correction: Correction, machines, drift=None, noise=None
+    study, correction: Correction, machines, drift=None, noise=None, fit_noise=None
 ) -> np.ndarray:
     """Exact residual image errors of a block of machines, model units, (2, n, mf).
 
@@ -539,6 +569,9 @@ def calibrated_errors(
         Drift (model units), seen at the judged points only.
     noise : ndarray, shape (2, n, mt), optional
         Target feature location errors, model units, added to the target's errors.
+    fit_noise : ndarray, shape (n, p), optional
+        The target noise's share of the fitted parameters instead
+        (:meth:`Correction.draw_fit_noise`).
     """
     model = study.model
     judged = machines.errors if drift is None else machines.errors + drift
@@ -548,7 +581,7 @@ def calibrated_errors(
     e_T = np.stack(model.image_error(machines.errors, correction.target.points, machines.rail))
     if noise is not None:
         e_T = e_T + noise
-    return correction.residual(e_T, e_F)
+    return correction.residual(e_T, e_F, fit_noise)
 
 
 # ----------------------------------------------------------------- lengths
@@ -648,10 +681,11 @@ def removed_share(study, cal: Calibration, points=None) -> tuple:
 
 
 def calibrated_pixel_errors(
-    study, correction: Correction, machines, drift=None, noise=None
+    study, correction: Correction, machines, drift=None, noise=None, fit_noise=None
 ) -> np.ndarray:
     """:func:`calibrated_errors` in pixels, (2, n, mf)."""
-    return to_pixels(study, calibrated_errors(study, correction, machines, drift, noise))
+    r = calibrated_errors(study, correction, machines, drift, noise, fit_noise)
+    return to_pixels(study, r)
 
 
 _CORRECTIONS: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -684,8 +718,9 @@ def inspection_errors(
     """What a block of machines inspects after calibration: the Monte Carlo engine's input.
 
     Draws, from ``rng`` and in this order, the drift (one uniform per drift
-    band and machine) and the target noise (standard normals (2, n, mt)), so
-    that a block's numbers depend only on its generator.
+    band and machine) and the target noise's share of each machine's fit
+    (standard normals (n, p), :meth:`Correction.draw_fit_noise`), so that a
+    block's numbers depend only on its generator.
 
     Parameters
     ----------
@@ -706,11 +741,8 @@ def inspection_errors(
     fit = correction_for(study, cal)
     n, mf = len(machines.errors), len(study.field_mm)
     drift = drift_errors(study, cal, rng.random((n, len(cal.drift)))) if cal.drift else None
-    sigma = noise_sigma(cal, study.camera)
-    noise = None
-    if fit.fitted and np.any(sigma > 0):
-        noise = rng.standard_normal((2, n, len(fit.target.points))) * sigma[:, None, None]
-    r = calibrated_errors(study, fit, machines, drift, noise)
+    fit_noise = fit.draw_fit_noise(noise_sigma(cal, study.camera), rng, n)
+    r = calibrated_errors(study, fit, machines, drift, fit_noise=fit_noise)
     ends = split_geometry(fit.judged, mf)
     lengths = length_errors(study.model, cal, ends, r[:, :, mf:]) if cal.measurands else None
     return to_pixels(study, r[:, :, :mf]), (np.zeros((n, 0)) if lengths is None else 1e3 * lengths)

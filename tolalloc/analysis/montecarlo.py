@@ -243,18 +243,17 @@ def _calibrated_parts(study: Study, machines: Machines, rng, slices):
     drift = None
     if cal.drift:
         drift = calibration.drift_errors(study, cal, rng.random((n, len(cal.drift))))
-    sigma = calibration.noise_sigma(cal, study.camera)
-    noise = None
-    if fit.fitted and np.any(sigma > 0):
-        noise = rng.standard_normal((2, n, len(fit.target.points)))
-        noise *= sigma[:, None, None]  # in place: a block's target is the largest array here
+    fit_noise = fit.draw_fit_noise(calibration.noise_sigma(cal, study.camera), rng, n)
     judged = machines.errors if drift is None else machines.errors + drift
     theta = None
     if fit.fitted:
         e_T = model.image_error_array(machines.errors, fit.target.points, machines.rail)
-        if noise is not None:
-            e_T += noise
-        theta = np.moveaxis(e_T, 0, 1).reshape(n, -1) @ fit.solve.T  # (n, p): one fit a machine
+        # One fit a machine, (n, p), by einsum rather than BLAS: OpenBLAS's threads spin
+        # for a while after a product and take a core from the profile kernel's threads
+        # that follow (its target call 10 -> 18 ms a block on two cores).
+        theta = np.einsum("dnt,pdt->np", e_T, fit.solve.reshape(len(fit.solve), 2, -1))
+        if fit_noise is not None:
+            theta += fit_noise
     apply = fit.apply.reshape(2, len(fit.judged.points), -1)
 
     def residual(rows):

@@ -12,6 +12,7 @@ the object x), ``y`` the along-line coordinate in image-plane mm.
 
 from __future__ import annotations
 
+import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -32,6 +33,23 @@ NEWTON_STEPS = 4
 MAX_PASSES = 8
 #: Fewer machines than this per thread are not worth a thread.
 MIN_MACHINES_PER_THREAD = 64
+#: Fields whose error-free image is kept, and the most points of one kept beside the last.
+KEPT_FIELDS = 4
+KEPT_POINTS = 1 << 16
+
+
+_POOL: list = []  # [(process id, threads, pool)]
+
+
+def _helpers(count: int) -> ThreadPoolExecutor:
+    """A pool of at least ``count`` threads for the profile kernel's ranges, kept for
+    the process: the largest asked for so far (idle threads cost nothing), and a new
+    one in a forked child, whose copy of the parent's pool has no threads behind it."""
+    kept = _POOL[0] if _POOL else None
+    if kept is None or kept[0] != os.getpid() or kept[1] < count:
+        kept = (os.getpid(), count, ThreadPoolExecutor(count, thread_name_prefix="tolalloc"))
+        _POOL[:] = [kept]
+    return kept[2]
 
 
 def _as_points(points):
@@ -56,7 +74,7 @@ class ErrorModel:
         self._d_nominal = d[0]
         # Camera x of the object origin at q = 0: fixes where image x = object x.
         self._x_origin = M[0, 0, 3]
-        self._ideal = None
+        self._ideal = ()
 
     def camera_points(self, errors, points, rail=None):
         """Camera-frame coordinates of object points at their view-plane crossing.
@@ -177,11 +195,14 @@ class ErrorModel:
         threads = max(1, min(kernels.threads(), n // MIN_MACHINES_PER_THREAD))
         edges = np.linspace(0, n, threads + 1).astype(int)
         ranges = list(zip(edges[:-1], edges[1:], strict=True))
-        if threads == 1:
+        # The first range here, the others in threads kept from call to call: starting
+        # threads for every call cost more than the kernel of a small block.
+        others = [_helpers(threads - 1).submit(rows, r) for r in ranges[1:]]
+        try:
             rows(ranges[0])
-        else:
-            with ThreadPoolExecutor(threads) as pool:
-                list(pool.map(rows, ranges))
+        finally:
+            for done in others:
+                done.result()
         return out_x, out_y
 
     def _kernel(self, errors, points, x_ideal, y_ideal):
@@ -201,17 +222,21 @@ class ErrorModel:
         return x_img, self.camera.project(y_c, z_c)
 
     def _ideal_image(self, points):
-        """:meth:`image` of the error-free machine, (1, m) each; the last field's is kept.
+        """:meth:`image` of the error-free machine, (1, m) each; the last fields' are kept.
 
-        A Monte Carlo run asks for the same field's ideal image once a block: the
-        numpy path costs about as much per block as a tenth of the model.
+        A Monte Carlo run asks for the same field's ideal image once a block (a
+        calibrated one for its target's and its judged points' in turn): the numpy
+        path costs about as much per block as a tenth of the model. The last field
+        is kept whatever its size, up to :data:`KEPT_FIELDS` - 1 before it if small.
         """
         P = np.atleast_2d(np.asarray(points, dtype=float))
         kept = self._ideal
-        if kept is not None and kept[0].shape == P.shape and np.array_equal(kept[0], P):
-            return kept[1]
+        for field, ideal in kept:
+            if field.shape == P.shape and np.array_equal(field, P):
+                return ideal
         ideal = self.image(np.zeros((1, len(self.sources))), P)
-        self._ideal = (P.copy(), ideal)  # one tuple: a thread reads the old pair or the new
+        small = [k for k in kept if len(k[0]) <= KEPT_POINTS][: KEPT_FIELDS - 1]
+        self._ideal = ((P.copy(), ideal), *small)  # one tuple: a thread reads old or new
         return ideal
 
     def image_error(self, errors, points, rail=None):
