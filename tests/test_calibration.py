@@ -675,6 +675,26 @@ def test_inspection_errors_split_field_and_lengths(with_tolerances):
     assert np.abs(um).max() > 0
 
 
+def test_inspection_errors_without_measurands_have_no_lengths(with_tolerances):
+    """No measurands: an (n, 0) array of lengths, and the field's pixels as with them."""
+    study = with_tolerances("delta12x = 10\neps56x = 30\n")
+    doc = {"calibration": {"model": "affine", "target_noise_px": 0.05}}
+    cal = parse_calibration("s.toml", doc, study.field_mm, study.tolerances, study.sources)
+    space = InputSpace(study)
+    rng = np.random.default_rng(6)
+    machines = space.map(rng.random((20, space.dimension)))
+    px, um = C.inspection_errors(study, machines, rng, cal)
+    assert um.shape == (20, 0) and um.dtype == float
+    rng = np.random.default_rng(6)
+    machines = space.map(rng.random((20, space.dimension)))
+    fit = C.Correction(cal, study.model, study.field_mm)
+    fit_noise = rng.standard_normal((20, fit.solve.shape[0])) @ fit.noise_factor(
+        C.noise_sigma(cal, study.camera)
+    )
+    direct = C.calibrated_pixel_errors(study, fit, machines, fit_noise=fit_noise)
+    np.testing.assert_allclose(px, direct, rtol=1e-9, atol=1e-12)
+
+
 def test_surrogate_terms_add_up_to_the_variance(with_tolerances):
     study = with_tolerances(SMALL)
     cal = Calibration("affine", 0, DENSE, True, np.array([0.02, 0.03]))
@@ -723,6 +743,14 @@ def test_operator_and_deterministic_noise_are_the_hat_matrix(with_tolerances):
     n = np.random.default_rng(8).normal(size=(2, 3, len(GRID))) * 1e-3
     r = C.calibrated_errors(study, fit, Machines(np.zeros((3, len(study.sources))), None), noise=n)
     np.testing.assert_allclose(r, -np.einsum("ft,dnt->dnf", H, n), atol=1e-15)
+    # In pixels: x over the scan pitch, y over the pixel pitch.
+    px = C.calibrated_pixel_errors(
+        study, fit, Machines(np.zeros((3, len(study.sources))), None), noise=n
+    )
+    pitch = np.array([study.camera.scan_pitch_mm, study.camera.pixel_pitch_mm])
+    np.testing.assert_allclose(
+        px, -np.einsum("ft,dnt->dnf", H, n) / pitch[:, None, None], atol=1e-12
+    )
 
 
 def test_removed_share(with_tolerances):

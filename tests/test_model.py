@@ -442,3 +442,46 @@ def test_the_profile_paths_bits_do_not_depend_on_which_kernel_compiled_first(tmp
         )
         results.append(np.load(out))
     np.testing.assert_array_equal(results[0], results[1])
+
+
+def _profile_in_child(model, errors, points, rail, queue):
+    queue.put(model.image_error(errors, points, rail))
+
+
+def test_the_profile_paths_kept_threads_are_made_anew_in_a_forked_child(paper):
+    """The profile path keeps its helper threads for the process; a forked child has the
+    parent's pool object but none of its threads, and must start its own (it hung)."""
+    import multiprocessing
+
+    import numba
+
+    from tolalloc.analysis.sampling import space_for
+    from tolalloc.model import error_model
+
+    space = space_for(paper)
+    machines = space.map(np.random.default_rng(9).random((300, space.dimension)))
+    P = paper.field_mm
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        parent = paper.model.image_error(machines.errors, P, machines.rail)
+        if numba.get_num_threads() < 2:
+            pytest.skip("one thread: the profile path keeps no helper threads")
+        assert error_model._POOL, "the parent kept no helper threads"
+        ctx = multiprocessing.get_context("fork")
+        queue = ctx.Queue()
+        child = ctx.Process(
+            target=_profile_in_child, args=(paper.model, machines.errors, P, machines.rail, queue)
+        )
+        child.start()
+        try:
+            got = queue.get(timeout=60)
+        finally:
+            child.join(30)
+            if child.is_alive():
+                child.kill()
+    finally:
+        numba.set_num_threads(before)
+    assert child.exitcode == 0
+    for a, b in zip(parent, got, strict=True):
+        np.testing.assert_array_equal(a, b)

@@ -193,3 +193,66 @@ def test_image_error_array_is_the_stacked_image_error(paper):
         np.testing.assert_array_equal(
             got, np.stack(paper.model.image_error(machines.errors, P, rail))
         )
+
+
+def test_the_error_free_image_is_kept_for_four_fields(monkeypatch):
+    """A calibrated block asks for its target's and its judged points' images in turn:
+    the last four fields are kept (the last one whatever its size, the others only up
+    to KEPT_POINTS points), so each is computed once."""
+    from tolalloc.model import error_model
+
+    model = load_study(PAPER).model
+    computed = []
+    image = type(model).image
+
+    def counting(self, errors, points, rail=None):
+        computed.append(len(points))
+        return image(self, errors, points, rail)
+
+    monkeypatch.setattr(type(model), "image", counting)
+    rng = np.random.default_rng(3)
+    fields = [rng.uniform(-100, 100, (k + 2, 2)) for k in range(5)]
+    E = np.zeros((2, len(model.sources)))
+    for _ in range(3):  # four fields in turn: each computed once
+        for P in fields[:4]:
+            model.image_error(E, P)
+    assert computed == [2, 3, 4, 5]
+    computed.clear()
+    for _ in range(2):  # five in turn: the fifth evicts the oldest computed, and so on
+        for P in fields:
+            model.image_error(E, P)
+    assert computed == [6, 2, 3, 4, 5, 6]
+    computed.clear()
+    at_limit = rng.uniform(-100, 100, (error_model.KEPT_POINTS, 2))
+    above = rng.uniform(-100, 100, (error_model.KEPT_POINTS + 1, 2))
+    for k, big in enumerate((at_limit, above)):
+        for P in (big, rng.uniform(-100, 100, (7 + k, 2)), big):  # a new field after it
+            model.image_error(E, P)
+    # At the limit it stays beside the next field; one point more and it is computed again.
+    assert computed == [len(at_limit), 7, len(above), 8, len(above)]
+
+
+def test_the_profile_path_keeps_its_helper_threads():
+    """Two threads' calls reuse one pool of helper threads (a pool started for every call
+    cost more than the kernel of a small block), and a call wanting more makes a larger one."""
+    import numba
+
+    from tolalloc.model import error_model
+
+    study = load_study(PAPER)
+    space = space_for(study)
+    machines = space.map(np.random.default_rng(5).random((200, space.dimension)))
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        if numba.get_num_threads() < 2:
+            pytest.skip("one thread: no helper threads")
+        study.model.image_error(machines.errors, study.field_mm, machines.rail)
+        pool = error_model._POOL[0][2]
+        study.model.image_error(machines.errors, study.field_mm, machines.rail)
+        assert error_model._POOL[0][2] is pool
+        assert error_model._helpers(1) is pool  # fewer wanted: the same pool
+        assert error_model._helpers(3) is not pool  # more: a larger one
+        assert error_model._helpers(3) is error_model._helpers(2)
+    finally:
+        numba.set_num_threads(before)
