@@ -751,6 +751,11 @@ def test_operator_and_deterministic_noise_are_the_hat_matrix(with_tolerances):
     np.testing.assert_allclose(
         px, -np.einsum("ft,dnt->dnf", H, n) / pitch[:, None, None], atol=1e-12
     )
+    with pytest.raises(ValueError, match="not both"):  # the same noise counted twice
+        C.calibrated_errors(
+            study, fit, Machines(np.zeros((3, len(study.sources))), None), noise=n,
+            fit_noise=np.zeros((3, fit.solve.shape[0])),
+        )  # fmt: skip
 
 
 def test_removed_share(with_tolerances):

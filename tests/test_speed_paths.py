@@ -233,7 +233,7 @@ def test_the_error_free_image_is_kept_for_four_fields(monkeypatch):
 
 
 def test_the_profile_path_keeps_its_helper_threads():
-    """Two threads' calls reuse one pool of helper threads (a pool started for every call
+    """Calls on two threads reuse one pool of helper threads (a pool started for every call
     cost more than the kernel of a small block), and a call wanting more makes a larger one."""
     import numba
 

@@ -258,7 +258,8 @@ class Correction:
         """
         if not self.fitted or not np.any(np.asarray(sigma) > 0):
             return None
-        return rng.standard_normal((n, self.solve.shape[0])) @ self.noise_factor(sigma)
+        z = rng.standard_normal((n, self.solve.shape[0]))
+        return np.einsum("np,pq->nq", z, self.noise_factor(sigma))  # no BLAS threads
 
 
 def noise_sigma(cal: Calibration, camera) -> np.ndarray:
@@ -570,9 +571,15 @@ def calibrated_errors(
     noise : ndarray, shape (2, n, mt), optional
         Target feature location errors, model units, added to the target's errors.
     fit_noise : ndarray, shape (n, p), optional
-        The target noise's share of the fitted parameters instead
-        (:meth:`Correction.draw_fit_noise`).
+        The target noise's share of the fitted parameters
+        (:meth:`Correction.draw_fit_noise`), added to the fit: the same noise as
+        ``noise`` in another form, so not both.
     """
+    if noise is not None and fit_noise is not None:
+        raise ValueError(
+            "give the target noise as feature errors (noise) or as its share of the"
+            " fit (fit_noise), not both"
+        )
     model = study.model
     judged = machines.errors if drift is None else machines.errors + drift
     e_F = np.stack(model.image_error(judged, correction.judged.points, machines.rail))

@@ -230,7 +230,8 @@ def _fold_points(parts) -> tuple[np.ndarray, Moments]:
 def _calibrated_parts(study: Study, machines: Machines, rng, slices):
     """:func:`~tolalloc.analysis.calibration.inspection_errors`, a run of field points at a time.
 
-    Draws the drift and the target noise from ``rng`` in its order, fits every
+    Draws the drift and the target noise's share of each fit from ``rng`` in its
+    order (:meth:`~tolalloc.analysis.calibration.Correction.draw_fit_noise`), fits every
     machine once, then yields the residual pixels (2, n, b) of each run; the
     correction is summed parameter by parameter, so that no run's size changes a
     bit. Returns ``(runs, lengths_um)``, lengths (n, k) as inspection_errors.

@@ -13,7 +13,7 @@ the object x), ``y`` the along-line coordinate in image-plane mm.
 from __future__ import annotations
 
 import os
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
 
@@ -201,8 +201,9 @@ class ErrorModel:
         try:
             rows(ranges[0])
         finally:
-            for done in others:
-                done.result()
+            wait(others)  # no thread writes into the outputs once this returns or raises
+        for done in others:
+            done.result()
         return out_x, out_y
 
     def _kernel(self, errors, points, x_ideal, y_ideal):

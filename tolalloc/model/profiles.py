@@ -174,7 +174,7 @@ class RailProfiles:
         return np.column_stack([a, d0 * a + 2.0 * e1 * (d1 + 1.0) + d2])
 
     def _merged_series(self, constant):
-        """Per component and power, its series parts summed over machines, the
+        """Per component and power, each machine's series parts summed and the
         component's constant added: ``terms`` (6, D + 1, n), and the degrees (6,),
         -1 for a component without a series.
 
