@@ -218,7 +218,7 @@ def test_the_error_free_image_is_kept_for_four_fields(monkeypatch):
             model.image_error(E, P)
     assert computed == [2, 3, 4, 5]
     computed.clear()
-    for _ in range(2):  # five in turn: the fifth evicts the oldest computed, and so on
+    for _ in range(2):  # five in turn: the fifth evicts the least recently used, and so on
         for P in fields:
             model.image_error(E, P)
     assert computed == [6, 2, 3, 4, 5, 6]
@@ -230,6 +230,12 @@ def test_the_error_free_image_is_kept_for_four_fields(monkeypatch):
             model.image_error(E, P)
     # At the limit it stays beside the next field; one point more and it is computed again.
     assert computed == [len(at_limit), 7, len(above), 8, len(above)]
+    computed.clear()
+    fresh = [rng.uniform(-100, 100, (20 + k, 2)) for k in range(5)]
+    for P in (*fresh[:4], fresh[0], fresh[4], fresh[0], fresh[1]):
+        model.image_error(E, P)
+    # The least recently used goes: the first field, used again, outlives the second.
+    assert computed == [20, 21, 22, 23, 24, 21]
 
 
 def test_the_profile_path_keeps_its_helper_threads():

@@ -228,16 +228,19 @@ class ErrorModel:
         A Monte Carlo run asks for the same field's ideal image once a block (a
         calibrated one for its target's and its judged points' in turn): the numpy
         path costs about as much per block as a tenth of the model. The last field
-        is kept whatever its size, up to :data:`KEPT_FIELDS` - 1 before it if small.
+        is kept whatever its size, up to :data:`KEPT_FIELDS` - 1 used before it if small
+        (the least recently used goes first).
         """
         P = np.atleast_2d(np.asarray(points, dtype=float))
-        kept = self._ideal
-        for field, ideal in kept:
+        kept = self._ideal  # most recently used first; one tuple: a thread reads old or new
+        for k, (field, ideal) in enumerate(kept):
             if field.shape == P.shape and np.array_equal(field, P):
+                if k:
+                    self._ideal = (kept[k], *kept[:k], *kept[k + 1 :])
                 return ideal
         ideal = self.image(np.zeros((1, len(self.sources))), P)
-        small = [k for k in kept if len(k[0]) <= KEPT_POINTS][: KEPT_FIELDS - 1]
-        self._ideal = ((P.copy(), ideal), *small)  # one tuple: a thread reads old or new
+        small = [e for e in kept if len(e[0]) <= KEPT_POINTS][: KEPT_FIELDS - 1]
+        self._ideal = ((P.copy(), ideal), *small)
         return ideal
 
     def image_error(self, errors, points, rail=None):
