@@ -262,3 +262,37 @@ def test_the_profile_path_keeps_its_helper_threads():
         assert error_model._helpers(3) is error_model._helpers(2)
     finally:
         numba.set_num_threads(before)
+
+
+def test_an_error_in_the_calling_threads_range_waits_for_the_helpers(monkeypatch):
+    """When the calling thread's range raises, the error reaches the caller only after
+    every helper range has ended: no thread writes into the outputs afterwards."""
+    import threading
+    import time
+
+    import numba
+
+    from tolalloc.model import kernels
+
+    study = load_study(PAPER)
+    space = space_for(study)
+    machines = space.map(np.random.default_rng(5).random((200, space.dimension)))
+    caller, ended = threading.get_ident(), []
+
+    def kernel(errors, chain, img, rail, passes, start, stop, out_x, out_y):
+        if threading.get_ident() == caller:
+            raise RuntimeError("range failed")
+        time.sleep(0.3)
+        ended.append(start)
+
+    before = numba.get_num_threads()
+    try:
+        numba.set_num_threads(min(2, numba.config.NUMBA_NUM_THREADS))
+        if numba.get_num_threads() < 2:
+            pytest.skip("one thread: no helper threads")
+        monkeypatch.setattr(kernels, "profile_image_error", kernel)
+        with pytest.raises(RuntimeError, match="range failed"):
+            study.model.image_error(machines.errors, study.field_mm, machines.rail)
+        assert ended == [100]  # the helper's range, ended before the error came back
+    finally:
+        numba.set_num_threads(before)
