@@ -197,7 +197,8 @@ class ErrorModel:
         ranges = list(zip(edges[:-1], edges[1:], strict=True))
         # The first range here, the others in threads kept from call to call: starting
         # threads for every call cost more than the kernel of a small block.
-        others = [_helpers(threads - 1).submit(rows, r) for r in ranges[1:]]
+        pool = _helpers(threads - 1) if threads > 1 else None
+        others = [pool.submit(rows, r) for r in ranges[1:]]
         try:
             rows(ranges[0])
         finally:
