@@ -7,6 +7,7 @@ import re
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 CAMERA_BLOCK = re.compile(r"\[camera\].*?(?=\n\[field\])", re.S)
@@ -368,3 +369,24 @@ def test_malformed_profile_names_its_key(paper_text, write_study, line, key, mes
     with pytest.raises(StudyError) as info:
         tolalloc.load_study(path)
     assert key in info.value.key and message in str(info.value), str(info.value)
+
+
+def test_raw_point_field_near_the_travel_end_loads(paper_text, write_study, cli):
+    """A raw study never uses its default target, so a point field inside the travel loads
+    even where that target (the field shifted by half its spacing) would leave the travel;
+    fitting a model to it (--calibration) then names the default target and what to add."""
+    import tolalloc
+    from tolalloc.errors import StudyError
+
+    grid = "x_mm = [-100.0, 100.0]\ny_mm = [-100.0, 100.0]\nnx = 12\nny = 11"
+    text = edit(paper_text, grid, "points = [[0.0, 0.0], [140.0, 0.0]]")
+    study = tolalloc.load_study(write_study(text))  # its default target reaches x = 210 mm
+    assert np.abs(study.calibration.target_mm[:, 0]).max() > 150.0
+    with pytest.raises(StudyError, match=r"default target.*outside the travel.*give a"):
+        study.with_calibration("offset")
+    r = cli("simulate", write_study(text, "c.toml"), "--samples", 64, "--calibration", "offset")
+    assert r.exit_code == 2 and "default target" in r.output
+    given = text + '\n[calibration]\ntarget = { points = [[200.0, 0.0]] }\n'
+    with pytest.raises(StudyError, match=r"\[calibration\] target.*outside the travel") as e:
+        tolalloc.load_study(write_study(given, "g.toml"))
+    assert "default target" not in str(e.value)  # a target the study gave is checked as given

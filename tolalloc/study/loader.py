@@ -314,9 +314,12 @@ class Study:
         Raises
         ------
         StudyError
-            The study's target cannot determine the model (key ``[calibration] target``).
+            The study's target cannot determine the model, or lies beyond the pinhole's
+            side or the rail travel (key ``[calibration] target``).
         """
-        return replace(self, calibration=self.calibration.with_model(model, degree))
+        study = replace(self, calibration=self.calibration.with_model(model, degree))
+        _check_target(Reader(self.path), study)
+        return study
 
 
 def load_study(path: str | os.PathLike) -> Study:
@@ -622,7 +625,7 @@ def _check_geometry(r: Reader, study: Study):
             f"outside the travel [{lo:g}, {hi:g}]",
         )
     cal = study.calibration
-    _check_points(r, study, "[calibration] target", cal.target_mm)
+    _check_target(r, study)
     _check_points(r, study, "[[measurand]] points", cal.measurand_points)
     for name, tol in study.tolerances.items():
         if tol.profile == "periodic":
@@ -630,18 +633,32 @@ def _check_geometry(r: Reader, study: Study):
                 warnings.warn(f"{r.path}: [tolerances] {message}", StudyWarning, 3)
 
 
-def _check_points(r: Reader, study: Study, key: str, points):
-    """Calibration target or measurand points: beyond the pinhole, within the rail travel."""
+def _check_points(r: Reader, study: Study, key: str, points, default: bool = False):
+    """Calibration target or measurand points: beyond the pinhole, within the rail travel.
+
+    ``default``: the points are the default target, which the message says, so that a
+    user who gave none knows what to add.
+    """
     if not len(points):
         return
     q, _, z_c = study.model.camera_points(np.zeros((1, len(study.sources))), points)
     f = study.camera.focal_length_mm
+    what = "the default target (the field shifted by half its spacing): " if default else ""
+    hint = "; give a [calibration] target" if default else ""
     if np.any(z_c + f >= 0):
-        r.fail(key, f"a point lies within the focal length ({f} mm) of the camera")
+        r.fail(key, f"{what}a point lies within the focal length ({f} mm) of the camera{hint}")
     lo, hi = study.chain.rail_joint.travel_mm
     if q.min() < lo or q.max() > hi:
         r.fail(
             key,
-            f"points are scanned at rail positions {q.min():g} to {q.max():g} mm, "
-            f"outside the travel [{lo:g}, {hi:g}]",
+            f"{what}points are scanned at rail positions {q.min():g} to {q.max():g} mm, "
+            f"outside the travel [{lo:g}, {hi:g}]{hint}",
         )
+
+
+def _check_target(r: Reader, study: Study):
+    """The calibration target, if given or once a model is fitted to it: a raw study's
+    default target is never used, so a field near the travel's ends loads."""
+    cal = study.calibration
+    if cal.target_given or cal.n_parameters:
+        _check_points(r, study, "[calibration] target", cal.target_mm, not cal.target_given)
