@@ -485,3 +485,67 @@ def test_the_profile_paths_kept_threads_are_made_anew_in_a_forked_child(paper):
     assert child.exitcode == 0
     for a, b in zip(parent, got, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+@pytest.mark.parametrize("spec", [LONG_OBJECT, CAMERA_RIDES], ids=["lead_error", "camera_pitch"])
+def test_profile_kernel_on_a_rail_that_nearly_stops_the_scan(spec):
+    """A profile that flattens camera x along the rail to a tenth of its nominal slope (still
+    monotone: one crossing) converges to the crossing, not to where the passes ran out.
+
+    The nominal slope's step converges only by the factor (1 - slope) a pass there: the
+    kernel once returned errors of 0.02-0.04 mm (about 1 px) for a lead error of A k = 0.9.
+    """
+    from tolalloc.model.profiles import RailProfiles
+
+    model = ErrorModel(as_chain(spec), CAMERA)
+    rng = np.random.default_rng(21)
+    n, S, cols = 12, len(model.sources), model._rail_columns
+    static = random_errors(rng, n, S, 0.01, 1e-4)
+    static[:, cols] = 0.0
+    rail = RailProfiles(n, (-500.0, 500.0))
+    k = 2.0 * np.pi / 2.0  # a 2 mm period
+    steep = np.linspace(0.80, 0.97, n)  # the profile's slope over the nominal one, at its steepest
+    if spec is LONG_OBJECT:  # delta x = A sin(k q + phase), slope A k
+        rail.add_periodic(0, steep / k, rng.uniform(0, 2 * np.pi, n), 2.0)
+    else:  # pitch B sin(k q + phase) over the lever from the rail to the object plane
+        lever = 400.0 - 105.0  # the rail's frame (z = 400 mm) over the object plane (105)
+        rail.add_periodic(4, steep / (k * lever), rng.uniform(0, 2 * np.pi, n), 2.0)
+    ex, ey = model.image_error(static, POINTS, rail)
+    worst = 0.0
+    for i in range(n):
+
+        def errors_at(q, i=i):
+            e = static[i].copy()
+            e[cols] += [np.broadcast_to(c, (n, 1))[i, 0] for c in rail(np.full((n, 1), q))]
+            return e
+
+        for j, p in enumerate(POINTS):
+            q = reference.crossing(spec, errors_at, p)
+            qs = q + np.linspace(-3.0, 3.0, 601)  # one crossing: camera x monotone around it
+            x = [reference.object_point_in_camera(spec, errors_at, p, s)[0] for s in qs]
+            assert np.all(np.diff(x) > 0) or np.all(np.diff(x) < 0)
+            rx, ry = reference.image_error(spec, (72.0, 8.64e-3), errors_at, p, S)
+            worst = max(worst, abs(ex[i, j] - rx), abs(ey[i, j] - ry))
+    assert worst < 1e-11
+
+
+def test_profile_kernel_breaks_a_newton_cycle(paper):
+    """A monotone rail table on which Newton's method from the profile-free crossing
+    bounces between two rail positions forever: the bracketed passes halve it instead.
+
+    Only the lead error, a table: camera x of the point x = 1 mm is ``g(q) = 1 + q +
+    delta(q)``, here piecewise linear with slope 1/2 beyond |q| = 1/2 and 3/2 between,
+    ``g(-1) = -1``, ``g(1) = 1``: each end's step lands on the other. Its crossing is q = 0,
+    so the image x error is -1 mm (closed form), where plain Newton ends 1 mm off.
+    """
+    from tolalloc.model.profiles import RailProfiles
+
+    def g(q):  # the camera x wanted, continuous and increasing
+        return np.where(q <= -0.5, 0.5 * q - 0.5, np.where(q < 0.5, 1.5 * q, 0.5 * q + 0.5))
+
+    xp = np.array([-150.0, -0.5, 0.5, 150.0])
+    rail = RailProfiles(1, paper.chain.rail_joint.travel_mm)
+    rail.add_table(0, xp, g(xp) - xp - 1.0)  # delta x = g(q) - q - x
+    ex, ey = paper.model.image_error(np.zeros((1, len(paper.sources))), [[1.0, 0.0]], rail)
+    assert ex[0, 0] == pytest.approx(-1.0, abs=1e-12)  # image x = -q = 0 where x = 1
+    assert ey[0, 0] == pytest.approx(0.0, abs=1e-12)

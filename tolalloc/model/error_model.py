@@ -29,8 +29,9 @@ from tolalloc.model.transforms import generator_action, invert, rotate_xyz
 #: The count is fixed so that results never depend on the batch.
 NEWTON_STEPS = 4
 #: Most Newton steps per point in the kernel, which stops each point once solved
-#: (two on the paper's rail).
-MAX_PASSES = 8
+#: (two on the paper's rail); past the first few, bracketed, so halving at worst
+#: (see :func:`tolalloc.model.kernels._newton_bracketed`).
+MAX_PASSES = 64
 #: Fewer machines than this per thread are not worth a thread.
 MIN_MACHINES_PER_THREAD = 64
 #: Fields whose error-free image is kept, and the most points of one kept beside the last.

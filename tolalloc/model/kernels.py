@@ -228,6 +228,9 @@ MID_ANGLE = 0.125
 #: A point's crossing is solved once the error left after its last Newton step is
 #: below this many rounding units of its camera x (see :func:`_newton`).
 CONVERGED_ULPS = 8.0
+#: Passes taken by the vectorised step (:func:`_newton`); a point still unsolved after
+#: them goes on by :func:`_newton_bracketed`. The paper's rail needs two.
+FAST_PASSES = 4
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -510,6 +513,60 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     return remaining
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, first, bracket):
+    """:func:`_newton` for the points still unsolved after :data:`FAST_PASSES`, safeguarded.
+
+    There the profile has flattened camera x along the rail (or reversed it), and the
+    nominal slope's step converges only by the factor ``1 - slope`` a pass. Each point
+    keeps the rail positions where its camera x was last seen below and above zero
+    (rows ``bracket`` and ``bracket + 1``, reset if ``first``), takes the step with the
+    exact slope wherever that slope is positive (else the nominal one until both ends are
+    known), and halves the bracket instead where the step would leave it, or the slope
+    is not positive: a crossing between two evaluated positions is never lost,
+    and the steps near it converge quadratically. The same tests decide when a point is
+    solved. Rare, so written for clarity: this loop need not vectorise.
+    """
+    remaining = 0
+    inv_nominal = 1.0 / nominal
+    ulps = CONVERGED_ULPS * 2.220446049250313e-16
+    tol_q, bound_a, bound_b = ulps / abs(nominal), 8.0 * curvature[0], 8.0 * curvature[1]
+    lo_row, hi_row = bracket, bracket + 1
+    for j in range(W.shape[1]):
+        if first:
+            W[lo_row, j], W[hi_row, j] = -np.inf, np.inf
+        if not np.isnan(W[_QF, j]):
+            continue
+        q = W[_Q, j]
+        x, y, z, dx, dy, dz = _rail_vector(W, j, q, camera_side)
+        f = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + A[0, 3]
+        slope = A[0, 0] * dx + A[0, 1] * dy + A[0, 2] * dz
+        if f * inv_nominal < 0.0:  # camera x rises with q nominally: the crossing is above
+            W[lo_row, j] = max(W[lo_row, j], q)
+        elif f * inv_nominal > 0.0:
+            W[hi_row, j] = min(W[hi_row, j], q)
+        rising = slope * inv_nominal > 0.0
+        h = -f / (slope if rising else nominal)
+        exact = slope * inv_nominal > 0.25
+        size = W[_SIZE, j]
+        small = (bound_a * size + bound_b) * h * h <= ulps * size
+        inside = abs(sa * q + sb) <= rho
+        if (abs(h) <= tol_q * size) or (exact and inside and small) or f == 0.0 or last:
+            x, y, z = x + h * dx, y + h * dy, z + h * dz
+            W[_QF, j] = q + h
+            W[_YF, j] = A[1, 0] * x + A[1, 1] * y + A[1, 2] * z + A[1, 3]
+            W[_ZF, j] = A[2, 0] * x + A[2, 1] * y + A[2, 2] * z + A[2, 3]
+            continue
+        lo, hi = W[lo_row, j], W[hi_row, j]
+        step = q + h  # a rising step stays on the crossing's side of q, so within an open end
+        # A step onto an end already evaluated would repeat it: Newton's 2-cycles end here.
+        if np.isfinite(lo) and np.isfinite(hi) and not (rising and lo < step < hi):
+            step = 0.5 * (lo + hi)
+        W[_Q, j] = step
+        remaining += 1
+    return remaining
+
+
 @nb.njit(**{**_HELPER, "fastmath": {"contract"}})
 def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W, w8, ox, oy):
     """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
@@ -556,7 +613,15 @@ def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W
     sa, sb = rail.s_scale, rail.s_offset
     for it in range(passes):
         _evaluate(W, i, rail, other, it == 0)
-        if _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, it == passes - 1) == 0:
+        last = it == passes - 1
+        if it < FAST_PASSES:
+            left = _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last)
+        else:
+            first, bracket = it == FAST_PASSES, _PER + 2 * P
+            left = _newton_bracketed(
+                W, A, nominal, curvature, rho, sa, sb, camera_side, last, first, bracket
+            )
+        if left == 0:
             break
     f, k1, d, x0 = img.focal_length_mm, img.k1, img.d_nominal, img.x_origin
     x_ideal, y_ideal = img.x_ideal, img.y_ideal
@@ -608,7 +673,7 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
         for j in range(m):
             trig[2 * p, j] = np.sin(rail.wavenumber[p] * anchor[j])
             trig[2 * p + 1, j] = np.cos(rail.wavenumber[p] * anchor[j])
-    W = np.empty((_PER + 2 * P, m))
+    W = np.empty((_PER + 2 * P + 2, m))  # the last two rows: the bracketed passes' bounds
     w8 = np.empty((8, 3, 4))
     for i in range(start, stop):
         _profile_machine(
