@@ -95,6 +95,10 @@ CSV_CASES = {
     "unknown_column": ("delta12x,eps99q\n1,2\n", "eps99q"),
     "non_numeric": ("delta12x,eps15y\n1,2\n3,abc\n", "row 2"),
     "empty": ("", "not a readable CSV"),
+    # pandas would take the first field as an index and shift every value a column over
+    "longer_rows": ("delta12x,eps15y\n10,0,7\n1,2,3\n", "more fields than the header"),
+    "longer_rows_later": ("delta12x\n" + "1\n" * 3000 + "1,2\n" * 2, "readable CSV"),
+    "one_column_twice": ("delta12x,eps15y,delta12x\n1,2,3\n", "delta12x: the column appears"),
 }
 
 
@@ -116,6 +120,9 @@ def test_malformed_points_csv(cli, tmp_path, paper):
     points.write_text("x_mm\n1\n")
     result = cli("evaluate", paper.path, "--errors", errors, "--points", points)
     assert result.exit_code == 2 and "y_mm" in result.output and "p.csv" in result.output
+    points.write_text("x_mm,y_mm\n0,0,20\n")  # read as the point (0, 20) once
+    result = cli("evaluate", paper.path, "--errors", errors, "--points", points)
+    assert result.exit_code == 2 and "more fields than the header" in result.output
 
 
 def test_console_script_prints_no_traceback(tmp_path):
@@ -386,7 +393,7 @@ def test_raw_point_field_near_the_travel_end_loads(paper_text, write_study, cli)
         study.with_calibration("offset")
     r = cli("simulate", write_study(text, "c.toml"), "--samples", 64, "--calibration", "offset")
     assert r.exit_code == 2 and "default target" in r.output
-    given = text + '\n[calibration]\ntarget = { points = [[200.0, 0.0]] }\n'
+    given = text + "\n[calibration]\ntarget = { points = [[200.0, 0.0]] }\n"
     with pytest.raises(StudyError, match=r"\[calibration\] target.*outside the travel") as e:
         tolalloc.load_study(write_study(given, "g.toml"))
     assert "default target" not in str(e.value)  # a target the study gave is checked as given

@@ -29,7 +29,7 @@ from tolalloc import arguments
 from tolalloc.analysis.calibration import Correction, to_pixels
 from tolalloc.errors import ParameterError, StudyError
 from tolalloc.model.profiles import RailProfiles
-from tolalloc.study.csvio import read_numeric_csv
+from tolalloc.study.csvio import check_columns, read_numeric_csv
 
 if TYPE_CHECKING:
     from tolalloc.study.loader import Study
@@ -315,13 +315,9 @@ def iter_errors(study: Study, path, chunk: int = BLOCK) -> Iterator[pd.DataFrame
             df = _csv_call(path, lambda: next(reader, None))
             if df is None:
                 break
-            df.columns = [c.strip() for c in df.columns]
-            if first == 0:
-                for col in df.columns:
-                    if col not in allowed:
-                        raise StudyError(
-                            f"unknown column; expected some of {_short(allowed)}", path, col
-                        )
+            check_columns(df, allowed, path, header=first == 0)
+            if first:
+                df.columns = [c.strip() for c in df.columns]
             yield df.apply(_numbers, args=(path, first))
             first += len(df)
     if first == 0:
@@ -348,10 +344,6 @@ def _numbers(col: pd.Series, path: str, first: int) -> pd.Series:
             f"row {first + i + 1}: expected a finite number, got {col.iloc[i]!r}", path, col.name
         )
     return values.astype(float)
-
-
-def _short(names) -> str:
-    return ", ".join(names[:6]) + (f", ... ({len(names)} in all)" if len(names) > 6 else "")
 
 
 def write_blocks(blocks: Iterable[pd.DataFrame], stream: TextIO, as_json: bool = False) -> None:

@@ -23,17 +23,38 @@ def read_csv_text(path, allowed, required=()) -> pd.DataFrame:
         raise StudyError("file not found", path) from None
     except (OSError, pd.errors.ParserError, pd.errors.EmptyDataError, UnicodeDecodeError) as exc:
         raise StudyError(f"not a readable CSV file ({exc})", path) from None
-    df.columns = [c.strip() for c in df.columns]
-    allowed = list(allowed)
-    for col in df.columns:
-        if col not in allowed:
-            raise StudyError(f"unknown column; expected some of {_short(allowed)}", path, col)
+    check_columns(df, allowed, path)
     for col in required:
         if col not in df.columns:
             raise StudyError("missing required column", path, col)
     if len(df) == 0:
         raise StudyError("no data rows", path)
     return df
+
+
+def check_columns(df: pd.DataFrame, allowed, path: str, header: bool = True) -> None:
+    """Rows as long as the header, and its columns known and distinct (names stripped
+    in place); ``header=False`` for a later chunk of a file, whose rows only are checked.
+
+    pandas takes the leading fields of rows longer than the header as an index, so
+    that every value would land one column over: refused here.
+    """
+    if not isinstance(df.index, pd.RangeIndex):
+        raise StudyError(
+            f"data rows have more fields than the header's {len(df.columns)} columns",
+            path,
+        )
+    if not header:
+        return
+    df.columns = [c.strip() for c in df.columns]
+    allowed = list(allowed)
+    for col in df.columns:
+        if col in allowed:
+            continue
+        stem, _, suffix = col.rpartition(".")
+        if suffix.isdigit() and stem in df.columns:  # pandas renames a repeated name a.1
+            raise StudyError("the column appears more than once", path, stem)
+        raise StudyError(f"unknown column; expected some of {_short(allowed)}", path, col)
 
 
 def read_numeric_csv(path, allowed, required=()) -> pd.DataFrame:
