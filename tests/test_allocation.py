@@ -145,7 +145,16 @@ def test_allocate_json_and_revision(cli, paper, tmp_path):
         "iterations",
     } <= set(d)
     assert d["status"] == "verified" and d["yield_ci"][0] >= 0.9973
+    # The machines and the interval of the final run, as its own record has them: the
+    # sequential test may stop before --samples (the record once said 4096 regardless).
+    last = d["attempts"][-1]
+    assert d["verified_samples"] == last["samples"] and d["verdict_ci"] == last["yield_ci"]
+    assert d["verified_yield"] * d["verified_samples"] == pytest.approx(
+        round(d["verified_yield"] * d["verified_samples"]), abs=1e-6
+    )  # k of the machines run
     rev = tolalloc.load_study(out)
+    assert rev.record["verified_samples"] == d["verified_samples"] and rev.record["samples"] == 4096
+    assert rev.record["verdict_ci"] == d["verdict_ci"]
     assert rev.revision == "B" and rev.parent_path.resolve() == paper.path.resolve()
     assert rev.record["parent_sha256"] == paper.sha256 and rev.record["method"] == "rss"
     assert rev.record["verified_yield"] == d["verified_yield"] and rev.budget.x_px == 0.8

@@ -96,6 +96,9 @@ def test_the_command_line_says_continuous_and_rounded_cost_and_the_cap_once(cli,
     assert d["rounded"] == d["tolerances"] and set(d["continuous"]) == set(d["bounds"])
     assert d["bounds"]["eps23y"] == [1.0, 300.0]
     assert f"{d['cost_continuous']:.4g} continuous" in flat
+    lo, hi = (f"{100 * v:.3f}" for v in d["verdict_ci"])
+    assert f"interval {lo} to {hi} %" in flat  # the interval the verdict was read from
+    assert f"on {d['verified_samples']} machines;" in flat  # those the final run drew
 
 
 def test_general_tolerances_cap_every_band_and_a_source_s_max_overrides(write_study, paper_text):
@@ -205,10 +208,11 @@ def test_the_result_table_and_record_from_known_bands(synthetic):
         cost_rounded=2.0,
         capped=("eps23y",),
         bounds={n: (1.0, 300.0 if n.startswith("eps") else 100.0) for n in bands},
-        verification=SimpleNamespace(yield_=0.995, yield_ci=(0.991, 0.998)),
+        verification=SimpleNamespace(yield_=0.995, yield_ci=(0.991, 0.998), samples=1536),
         parent=synthetic,
         samples=2048,
         seed=3,
+        verdict_ci=(0.989, 0.999),
     )
     df = result.to_pandas().set_index("name")
     assert df.change.to_dict() == {
@@ -226,6 +230,8 @@ def test_the_result_table_and_record_from_known_bands(synthetic):
     assert (d["cost_continuous"], d["cost_rounded"], d["capped"]) == (1.0, 2.0, ["eps23y"])
     assert d["bounds"]["eps15y"] == [1.0, 300.0] and d["rounded"] == bands
     assert d["surrogate_budget_px"] == {"x": 0.4, "y": 0.45} and d["yield_ci"] == [0.991, 0.998]
+    # the machines the final run drew and the interval its verdict read, beside the setting
+    assert (d["samples"], d["verified_samples"], d["verdict_ci"]) == (2048, 1536, [0.989, 0.999])
     assert d["verified_yield"] == 0.995 and d["cost"] == pytest.approx(
         sum(10.0 / t for t in bands.values())
     )

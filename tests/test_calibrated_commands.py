@@ -256,6 +256,22 @@ def test_sensitivity_records_what_calibration_removes(cli, calibrated):
         assert rec[x["name"], x["direction"]]["raw_max_px"] == pytest.approx(x["max_abs_px"])
 
 
+def test_sensitivity_of_a_calibrated_study_with_sources_left_unbanded(cli, study_text):
+    """Sources without a band have sensitivities but no calibration column: the table shows
+    '-' and the JSON null for what calibration removes (it once raised a KeyError)."""
+    path = study_text("delta12x = 10\neps56x = 5\n", AFFINE)
+    r = cli("sensitivity", path, "--json")
+    assert r.exit_code == 0, r.output
+    rec = {(x["name"], x["direction"]): x for x in json.loads(r.stdout)}
+    assert rec["delta12x", "x"]["removed_pct"] == pytest.approx(100.0, abs=1e-6)  # an offset
+    unbanded = rec["delta23y", "y"]
+    assert unbanded["max_abs_px"] > 0 and unbanded["removed_pct"] is None
+    assert unbanded["terms"] == []
+    table = cli("sensitivity", path)
+    assert table.exit_code == 0, table.output
+    assert "delta23y" in table.output and "without a band" in table.output
+
+
 # ---------------------------------------------------------------- review
 
 

@@ -293,6 +293,9 @@ def sensitivity(
         records = df[keys].to_dict(orient="records")
         for rec in records if calibrated else ():
             key = (rec["name"], rec["direction"])
+            if key not in per_source.index:  # no band: the calibration's columns leave it out
+                rec.update(dict.fromkeys(removed_keys), terms=[])
+                continue
             rec.update(per_source.loc[key, removed_keys].to_dict())
             mine = terms[(terms.source == rec["name"]) & (terms.direction == rec["direction"])]
             mine = mine[mine.term != ""]
@@ -307,9 +310,11 @@ def sensitivity(
         for col in cols:
             t.add_column(col, justify="right" if "S" in col or "%" in col else "left")
         for r in part.itertuples():
-            extra = (
-                [f"{per_source.loc[(r.name, direction), 'removed_pct']:.1f}"] if calibrated else []
-            )
+            key = (r.name, direction)
+            extra = []
+            if calibrated:
+                banded = key in per_source.index
+                extra = [f"{per_source.loc[key, 'removed_pct']:.1f}" if banded else "-"]
             t.add_row(
                 r.name,
                 r.kind,
@@ -324,7 +329,8 @@ def sensitivity(
     if calibrated:
         out.print(
             f"removed %: share of the largest sensitivity the {s.calibration.model} calibration "
-            "removes (a rail profile: its largest term; negative: calibration adds error).",
+            "removes (a rail profile: its largest term; negative: calibration adds error; "
+            "-: a source without a band).",
             style="dim",
         )
 
@@ -651,7 +657,7 @@ def allocate(
         typer.Option("--sweep", help="LO:HI:N: cost against budget (px, both directions)."),
     ] = None,
     samples: Annotated[
-        int | None, typer.Option("--samples", help="Machines per verification.")
+        int | None, typer.Option("--samples", help="Least maximum machines of a verification run.")
     ] = None,
     seed: SeedOpt = 0,
     backend: BackendOpt = "local",
@@ -729,11 +735,12 @@ def _print_allocation(result, out_file):
             f"{r.cost_proposed:.3g}",
         )
     out.print(t)
-    lo, hi = result.yield_ci
+    lo, hi = result.verdict_ci
     out.print(
         f"status [bold]{result.status}[/]: yield {100 * result.verified_yield:.3f} % "
-        f"(95 % CI {100 * lo:.3f} to {100 * hi:.3f} %, target {100 * result.yield_target:.2f} %) "
-        f"on {result.samples} machines; cost {result.cost:.4g} (was {result.cost_before:.4g}); "
+        f"(verdict's 95 % interval {100 * lo:.3f} to {100 * hi:.3f} %, "
+        f"target {100 * result.yield_target:.2f} %) on {result.verified_samples} machines; "
+        f"cost {result.cost:.4g} (was {result.cost_before:.4g}); "
         f"{len(result.attempts)} Monte Carlo verifications, surrogate budget "
         f"{result.surrogate_scale:.3g} x ({result.budget_px[0]:g}, {result.budget_px[1]:g}) px",
         highlight=False,

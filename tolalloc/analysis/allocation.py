@@ -103,7 +103,12 @@ class AllocationResult:
     parent : Study
         The study allocated.
     samples, seed : int
-        Machines per verification run and their seed.
+        The least maximum of machines a verification run may reach (its plan may
+        allow more, and a sequential run stops once sure), and their seed.
+    verdict_ci : (float, float)
+        The yield interval the final verdict was read from: the sequential test's
+        anytime-valid one, or importance sampling's (``yield_ci`` is the plain 95 %
+        interval of the machines the final run drew, :attr:`verified_samples`).
     solve_s : float
         Time spent in the solver, s.
     """
@@ -130,10 +135,16 @@ class AllocationResult:
     samples: int = 0
     seed: int = 0
     solve_s: float = 0.0
+    verdict_ci: tuple = ()
 
     @property
     def verified_yield(self):
         return self.verification.yield_
+
+    @property
+    def verified_samples(self) -> int:
+        """Machines the final verification ran (its sequential test may stop early)."""
+        return int(self.verification.samples)
 
     @property
     def yield_ci(self):
@@ -190,6 +201,8 @@ class AllocationResult:
             "iterations": len(self.attempts),
             "attempts": [a.__dict__ | {"yield": a.yield_} for a in self.attempts],
             "samples": self.samples,
+            "verified_samples": self.verified_samples,
+            "verdict_ci": list(self.verdict_ci),
             "seed": self.seed,
         }
 
@@ -303,6 +316,7 @@ def allocate(
         samples=samples,
         seed=seed,
         solve_s=verifier.solve_s,
+        verdict_ci=tuple(float(v) for v in final.interval),
     )
 
 

@@ -358,7 +358,15 @@ class Review:
         if self.allocation is not None:
             out["allocation"] = {
                 k: self.allocation.to_dict()[k]
-                for k in ("status", "cost", "cost_before", "verified_yield", "yield_ci")
+                for k in (
+                    "status",
+                    "cost",
+                    "cost_before",
+                    "verified_yield",
+                    "yield_ci",
+                    "verdict_ci",
+                    "verified_samples",
+                )  # fmt: skip
             }
         elif self.allocation_error:
             out["allocation"] = {"status": "infeasible", "message": self.allocation_error}

@@ -92,6 +92,8 @@ REVISION_KEYS = (
     "verified_yield",
     "yield_ci",
     "samples",
+    "verified_samples",
+    "verdict_ci",
     "seed",
     "surrogate_scale",
     "tolalloc_version",

@@ -188,6 +188,8 @@ def _record(result, parent):
         "verified_yield": result.verified_yield,
         "yield_ci": list(result.yield_ci),
         "samples": result.samples,
+        "verified_samples": result.verified_samples,
+        "verdict_ci": list(result.verdict_ci),
         "seed": result.seed,
         "surrogate_scale": result.surrogate_scale,
         "tolalloc_version": __version__,
