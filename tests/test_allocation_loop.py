@@ -139,6 +139,24 @@ def test_general_tolerances_default_to_100_um_and_300_arcsec_in_the_study_s_unit
     )
 
 
+def test_drawing_steps_default_to_1_um_and_1_arcsec_in_the_study_s_units(write_study, paper_text):
+    """A study drawn in mm once got a 1 mm default step, above its 0.1 mm general cap, and
+    could not be allocated; its steps now default to 1 um and 1 arcsec, as its cap does."""
+    text = re.sub(r"^(step|general)_(linear|angular) = .*\n", "", paper_text, flags=re.M)
+    um = tolalloc.load_study(write_study(text, "um.toml")).allocation
+    assert (um.step_linear, um.step_angular) == (1.0, 1.0)
+    mm = text.replace('linear = "um"', 'linear = "mm"').replace(
+        'angular = "arcsec"', 'angular = "deg"'
+    )
+    other = tolalloc.load_study(write_study(mm, "mm.toml")).allocation
+    assert other.step_linear == pytest.approx(1e-3, rel=1e-15)
+    assert other.step_angular == pytest.approx(1.0 / 3600.0, rel=1e-15)
+    given = tolalloc.load_study(
+        write_study(text.replace("[allocation]", "[allocation]\nstep_linear = 5"))
+    )
+    assert given.allocation.step_linear == 5.0  # a step the study gives is its own units'
+
+
 @pytest.mark.parametrize(
     "line, message",
     [

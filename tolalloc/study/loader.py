@@ -114,7 +114,8 @@ class AllocationSettings:
     samples : int
         Monte Carlo machines per verification run.
     step_linear, step_angular : float
-        Drawing steps the bands are rounded to (drawing units).
+        Drawing steps the bands are rounded to (drawing units). Default :data:`STEP`
+        (1 um, 1 arcsec) in the study's units.
     series : str or None
         Round to a preferred-number series instead (R5, R10, R20).
     general_linear, general_angular : float
@@ -150,6 +151,8 @@ class AllocationSettings:
 #: and +-150 um from 30 to 120 mm) and +-300 arcsec (+-5', ISO 2768-1's angular tolerance for
 #: legs over 400 mm; ISO 2768-2 class H perpendicularity, 0.2 mm over 100 mm, is 412 arcsec).
 GENERAL = {"linear": (100.0, "um"), "angular": (300.0, "arcsec")}
+#: Default drawing steps: 1 um and 1 arcsec.
+STEP = {"linear": (1.0, "um"), "angular": (1.0, "arcsec")}
 
 
 @dataclass(frozen=True, eq=False)
@@ -401,24 +404,24 @@ def _parse_allocation(r: Reader, doc) -> AllocationSettings:
         method=r.string(t, "method", w, d.method, ("rss", "wc")),
         coverage=r.number(t, "coverage", w, d.coverage, "positive"),
         samples=r.integer(t, "samples", w, d.samples, minimum=1),
-        step_linear=r.number(t, "step_linear", w, d.step_linear, "positive"),
-        step_angular=r.number(t, "step_angular", w, d.step_angular, "positive"),
+        step_linear=_in_units(r, t, doc, "step_linear", "linear", STEP),
+        step_angular=_in_units(r, t, doc, "step_angular", "angular", STEP),
         series=r.string(t, "series", w, None, SERIES) if "series" in t else None,
-        general_linear=_general(r, t, doc, "linear"),
-        general_angular=_general(r, t, doc, "angular"),
+        general_linear=_in_units(r, t, doc, "general_linear", "linear", GENERAL),
+        general_angular=_in_units(r, t, doc, "general_angular", "angular", GENERAL),
         loosest_factor=(
             r.number(t, "loosest_factor", w, check="positive") if "loosest_factor" in t else None
         ),
     )
 
 
-def _general(r: Reader, t: dict, doc, kind: str) -> float:
-    """``[allocation] general_<kind>`` in drawing units, default :data:`GENERAL` converted
-    to the study's units (``[units]`` is checked before ``[allocation]``)."""
-    key = f"general_{kind}"
+def _in_units(r: Reader, t: dict, doc, key: str, kind: str, defaults: dict) -> float:
+    """``[allocation] <key>`` in drawing units, its default (``defaults[kind]``, a value and
+    its unit) converted to the study's units (``[units]`` is checked before ``[allocation]``),
+    so that a study drawn in mm or degrees gets the same steps and caps as one in um."""
     if key in t:
         return r.number(t, key, "[allocation]", check="positive")
-    value, unit = GENERAL[kind]
+    value, unit = defaults[kind]
     units = doc.get("units", {})
     drawing = units.get(kind, u.DEFAULT_UNITS[kind]) if isinstance(units, dict) else unit
     return value * u.factor(unit, kind) / u.factor(drawing, kind)
