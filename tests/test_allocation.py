@@ -216,6 +216,19 @@ def test_wc_allocation_and_sweep_on_the_command_line(cli, paper):
     assert cli("allocate", paper.path, "--sweep", "0.5:2:4").exit_code == 0
 
 
+def test_sweep_refuses_what_it_would_ignore(cli, paper, tmp_path):
+    """--sweep is the surrogate alone: a revision file, budgets or samples given with it
+    were silently dropped (no file written, exit 0); now refused before any work."""
+    out = tmp_path / "next.toml"
+    for extra in (["--out", out], ["--budget-x", "1.5"], ["--yield", "0.99", "--samples", "64"]):
+        r = cli("allocate", paper.path, "--sweep", "0.5:2:4", *extra)
+        assert r.exit_code == 2, r.output
+        assert "surrogate alone" in r.output and all(
+            str(a) in r.output for a in extra if str(a).startswith("--")
+        )
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(
     "args, message",
     [

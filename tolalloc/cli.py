@@ -669,6 +669,18 @@ def allocate(
     from tolalloc.analysis import allocation as al
     from tolalloc.analysis.stacks import check_surrogate_size
 
+    if sweep is not None:  # the surrogate alone: options of a verified allocation would be lost
+        given = {
+            "--out": out_file, "--budget-x": budget_x, "--budget-y": budget_y,
+            "--yield": yield_target, "--samples": samples, "--scheduler": scheduler,
+        }  # fmt: skip
+        ignored = [flag for flag, value in given.items() if value is not None]
+        if ignored:
+            raise ParameterError(
+                "sweep",
+                f"cost against budget comes from the surrogate alone, which takes no "
+                f"{', '.join(ignored)}; run allocate without --sweep for a verified revision",
+            )
     s = load(study, calibration)
     check_surrogate_size(s)  # a field too large for the surrogate, before any work
     if out_file is not None and sweep is None:
