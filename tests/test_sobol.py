@@ -27,6 +27,38 @@ def test_ishigami_through_the_same_analysis_path():
     np.testing.assert_allclose(r["ST"], ISHIGAMI["ST"], atol=0.02)
 
 
+def test_an_output_that_does_not_vary_is_left_out_and_the_others_ranked():
+    """Ishigami beside a constant: the constant has no indices (0/0), the other keeps its
+    analytic ones; with every output constant there is nothing to rank."""
+    both = lambda u: ishigami(u) | {"flat": np.full(len(u), 2.5)}  # noqa: E731
+    indices, _ = sobol_indices(["x1", "x2", "x3"], None, both, 2**13, seed=3)
+    assert list(indices) == ["y"]
+    np.testing.assert_allclose(indices["y"]["ST"], ISHIGAMI["ST"], atol=0.02)
+    flat = lambda u: {"flat": np.zeros(len(u))}  # noqa: E731
+    with pytest.raises(tolalloc.TolallocError, match="no output varies"):
+        sobol_indices(["x1", "x2", "x3"], None, flat, 64)
+
+
+def test_a_study_that_moves_the_image_in_x_only_is_ranked_in_x(with_tolerances, cli):
+    """Only x errors (delta12x, delta56x): y has no indices and says so; review and sobol
+    once refused the study ("output 'y' does not vary")."""
+    study = with_tolerances("delta12x = 10\ndelta56x = 5\n")
+    result = sobol(study, 64, seed=1)
+    assert result.outputs == ["x", "combined"] and result.constant == ["y"]
+    assert result.to_dict()["constant"] == ["y"]
+    assert set(result.to_pandas().output) == {"x", "combined"}
+    r = cli("sobol", study.path, "--samples", 64)
+    assert r.exit_code == 0, r.output
+    assert "y: does not vary over the bands; not ranked." in " ".join(r.output.split())
+    from dataclasses import replace
+
+    from tolalloc.report.review import run_review
+
+    quick = replace(study, allocation=replace(study.allocation, enabled=False))
+    html = run_review(quick, samples=2048, sobol_samples=64, seed=0).to_html()
+    assert "y does not vary over the bands: not ranked" in html
+
+
 def test_not_a_power_of_two_is_refused():
     with pytest.raises(tolalloc.ParameterError, match="power of two") as info:
         sobol_indices(["a"], None, ishigami, 1000)

@@ -552,6 +552,8 @@ def sobol(
                 r.name, f"{r.S1:.3f}", f"{r.S1_conf:.3f}", f"{r.ST:.3f}", f"{r.ST_conf:.3f}", note
             )
         out.print(t)
+    for name in result.constant:
+        out.print(f"{name}: does not vary over the bands; not ranked.")
     out.print("~ 0: the 95 % interval covers zero (not distinguishable from zero).", style="dim")
 
 

@@ -85,8 +85,9 @@ def sobol_indices(
     Returns
     -------
     indices : dict
-        Per output, SALib's result dict (``S1``, ``S1_conf``, ``ST``, ``ST_conf``
-        and, with ``second_order``, ``S2``, ``S2_conf``) and ``names``.
+        Per output that varies, SALib's result dict (``S1``, ``S1_conf``, ``ST``,
+        ``ST_conf`` and, with ``second_order``, ``S2``, ``S2_conf``) and ``names``;
+        an output constant over the samples has no indices and is left out.
     timing : dict
         Seconds spent sampling, evaluating the model and analysing.
     """
@@ -102,9 +103,11 @@ def sobol_indices(
     # SALib's bootstrap treats a seed of 0 as "unseeded": derive a nonzero one.
     boot_seed = int(np.random.SeedSequence(seed).generate_state(1)[0]) + 1
     result = {}
+    if not any(np.std(y) > 0 for y in outputs.values()):
+        raise TolallocError("no output varies over the bands; nothing to rank")
     for key, y in outputs.items():
-        if not np.std(y) > 0:
-            raise TolallocError(f"output {key!r} does not vary over the bands; nothing to rank")
+        if not np.std(y) > 0:  # constant (a study whose errors move the image one way only)
+            continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
             r = salib_analyze.analyze(
@@ -328,7 +331,8 @@ def sobol(
     StudyError
         The study has no tolerance to vary.
     TolallocError
-        An output does not vary over the bands (nothing to rank).
+        No output varies over the bands (nothing to rank); one that does not vary is
+        left out of the result (:attr:`SobolResult.constant`).
     """
     arguments.study(study)
     samples = check_power_of_two(samples, "samples")
@@ -394,6 +398,9 @@ class SobolResult:
             timing,
         )
         self.outputs = list(indices)
+        expected = POINT_OUTPUTS if point else OUTPUTS
+        #: Outputs that do not vary over the bands, so have no indices (not ranked).
+        self.constant = [k for k in expected if k not in indices]
 
     @property
     def evaluations(self) -> int:
@@ -452,6 +459,7 @@ class SobolResult:
             "seed": self.seed,
             "groups": self.groups,
             "indices": records(df),
+            "constant": self.constant,
         }
         if self.second_order:
             out["second_order"] = records(self.second_order_to_pandas())
