@@ -151,6 +151,11 @@ PROFILE_CASES = {
     "table_unordered": ('eps23sy = { profile = "table", table = "unordered.csv" }', "increasing"),
     "table_text": ('eps23sy = { profile = "table", table = "text.csv" }', "row 2"),
     "table_columns": ('eps23sy = { profile = "table", table = "columns.csv" }', "value"),
+    # beyond a metre or 45 degrees (1e200 um once overflowed into an internal error)
+    "band_beyond_a_metre": ("delta12x = 2e6", "delta12x.band: expected at most 1e+06 um (1000"),
+    "angle_beyond_45_deg": ("eps15y = [-1, 2e5]", "eps15y.band: expected at most 162000 arcsec"),
+    "value_beyond_a_metre": ("delta12x = { value = -1.5e6 }", "delta12x.value: expected at most"),
+    "huge_band": ("delta12x = 1e200", "got 1e+200"),
 }
 TABLES = {
     "short.csv": "position_mm,value\n0,1\n",

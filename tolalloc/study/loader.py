@@ -371,6 +371,7 @@ def load_study(path: str | os.PathLike) -> Study:
         record=_parse_record(r, doc),
         **meta,
     )
+    _check_magnitudes(r, study)
     cal = parse_calibration(path, doc, study.field_mm, study.tolerances, study.sources)
     study = replace(study, calibration=cal)
     _check_geometry(r, study)
@@ -608,6 +609,29 @@ def _check_source_names(r: Reader, chain):
     sources = chain.sources
     if len(set(sources)) != len(sources):
         r.fail("[chain]", "joint names give clashing source names; rename a joint")
+
+
+#: The largest error a band, a fixed value or an allocation bound may reach, per kind: a
+#: metre and 45 degrees are far beyond any assembly, and beyond them the model's numbers
+#: (and at 1e200 um its arithmetic) stop meaning anything.
+LARGEST = {"linear": (1000.0, "mm"), "angular": (45.0, "deg")}
+
+
+def _check_magnitudes(r: Reader, study: Study):
+    """Every band, fixed value and allocation bound within :data:`LARGEST`."""
+    for name, tol in study.tolerances.items():
+        kind = source_kind(name)
+        limit, unit = LARGEST[kind]
+        drawing = study.units[kind]
+        most = limit * u.factor(unit, kind) / u.factor(drawing, kind)
+        fixed = tol.value is not None  # a fixed error is its own band
+        extent = abs(tol.value) if fixed else max(abs(tol.lower), abs(tol.upper))
+        for key, value in (("value" if fixed else "band", extent), ("max", tol.max_band or 0.0)):
+            if value > most:
+                r.fail(
+                    f"[tolerances] {name}.{key}",
+                    f"expected at most {most:g} {drawing} ({limit:g} {unit}), got {value:g}",
+                )
 
 
 def _check_geometry(r: Reader, study: Study):
