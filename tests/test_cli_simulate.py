@@ -158,3 +158,14 @@ def test_the_engine_draws_no_terminal():
     code = "import sys, tolalloc.analysis.montecarlo; print('rich' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+def test_a_direction_without_error_reports_a_worst_of_plus_zero(cli, with_tolerances):
+    """Errors in x only: y's worst |error| is 0, not the -0.0 it was printed as."""
+    import math
+
+    study = with_tolerances("delta12x = 10\n")
+    r = cli("simulate", study.path, "--samples", 2048, "--json")
+    assert r.exit_code == 0, r.output
+    worst = json.loads(r.stdout)["y"]["max"]
+    assert worst == 0.0 and math.copysign(1.0, worst) == 1.0

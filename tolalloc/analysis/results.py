@@ -74,8 +74,10 @@ class SimulationResult:
         self.hist = stats.hist
         self.mean_px = stats.moments.mean
         self.std_px = stats.moments.std
+        # + 0.0: a worst |error| of exactly zero is folded as -0.0 where the errors are -0.0
         self.quantiles = {
-            d: {k: quantile(stats.hist[i], q) for k, q in QUANTILES.items()} | {"max": stats.max[i]}
+            d: {k: quantile(stats.hist[i], q) for k, q in QUANTILES.items()}
+            | {"max": stats.max[i] + 0.0}
             for i, d in enumerate("xy")
         }
         self.stacks = {k: np.asarray(v, dtype=float) for k, v in stacks.items()}
@@ -84,7 +86,7 @@ class SimulationResult:
         if stats.lengths is not None:
             h = stats.hist[2]
             self.length_quantiles = {k: quantile(h, q) for k, q in QUANTILES.items()} | {
-                "max": stats.max[2]
+                "max": stats.max[2] + 0.0
             }
 
     @property
