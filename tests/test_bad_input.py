@@ -64,6 +64,11 @@ CASES = {
         "travel_mm",
     ),
     "budget_not_positive": (lambda t: edit(t, "x_px = 2.0", "x_px = 0.0"), "[budget] x_px"),
+    # it names the report: '..' loaded, then review blamed --output for a hidden file
+    "hidden_name": (
+        lambda t: edit(t, 'name = "line_scan_paper"', 'name = ".."'),
+        "[study] name: expected letters",
+    ),
     "bad_distribution": (
         lambda t: edit(t, 'distribution = "normal"', 'distribution = "cauchy"'),
         "distribution",

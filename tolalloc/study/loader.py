@@ -53,7 +53,8 @@ _TOP = (
     "calibration",
     "measurand",
 )
-_NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+#: A study's name names its report and revision files: not hidden, so not led by a dot.
+_NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]*$")
 
 
 @dataclass(frozen=True)
@@ -383,7 +384,11 @@ def _parse_meta(r: Reader, doc):
     r.keys(t, ("name", "title", "revision", "parent"), "[study]")
     name = r.string(t, "name", "[study]")
     if not _NAME.match(name):
-        r.fail("[study] name", f"expected letters, digits, '_', '.' or '-' only, got {name!r}")
+        r.fail(
+            "[study] name",
+            f"expected letters, digits, '_', '.' or '-' only, not starting with '.' (it names "
+            f"the report and revision files), got {name!r}",
+        )
     return {
         "name": name,
         "title": r.string(t, "title", "[study]", name),
