@@ -665,6 +665,42 @@ def _check_geometry(r: Reader, study: Study):
         if tol.profile == "periodic":
             for message in periodic_resolution_warnings(q[0], tol.period_mm, name=name):
                 warnings.warn(f"{r.path}: [tolerances] {message}", StudyWarning, 3)
+    message = _reversal_warning(study)
+    if message:
+        warnings.warn(f"{r.path}: [tolerances] {message}", StudyWarning, 3)
+
+
+def _reversal_warning(study: Study) -> str | None:
+    """Whether the periodic rail profiles can run the scan backwards, and by how much.
+
+    A periodic part ``A sin(k q)`` moves camera x along the rail by up to ``|J| A k``
+    per mm of travel, ``J`` its first-order image x sensitivity (1 for the lead error, the
+    lever arm for a pitch or yaw), taken at the field's corners (it is affine in the
+    point). Their sum at full band reaching 1, some machines' camera x turns back over part
+    of a period: a point crosses the view plane more than once and has no single image.
+    """
+    parts = [(n, t) for n, t in study.tolerances.items() if t.profile == "periodic" and t.random]
+    if not parts:
+        return None
+    P = study.field_mm
+    corners = np.array(
+        [[x, y] for x in (P[:, 0].min(), P[:, 0].max()) for y in (P[:, 1].min(), P[:, 1].max())]
+    )
+    J = np.abs(study.model.jacobian(corners)[0]).max(axis=0)  # (S,), object mm per model unit
+    slope = 0.0
+    for name, tol in parts:
+        kind = source_kind(name)
+        amplitude = tol.half_width * u.factor(study.units[kind], kind)
+        slope += J[study.sources.index(name)] * amplitude * 2.0 * np.pi / tol.period_mm
+    if slope < 1.0:
+        return None
+    names = ", ".join(n for n, _ in parts)
+    return (
+        f"{names}: at full band the periodic rail errors tilt the scan by up to {slope:.2f} "
+        "of its own rate, so some machines' scan runs backwards over part of a period and "
+        "a point is imaged more than once (the model takes one of its crossings); tighten "
+        "the band or lengthen the period below a slope of 1"
+    )
 
 
 def _check_points(r: Reader, study: Study, key: str, points, default: bool = False):
