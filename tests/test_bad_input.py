@@ -104,6 +104,7 @@ CSV_CASES = {
     "longer_rows": ("delta12x,eps15y\n10,0,7\n1,2,3\n", "more fields than the header"),
     "longer_rows_later": ("delta12x\n" + "1\n" * 3000 + "1,2\n" * 2, "readable CSV"),
     "one_column_twice": ("delta12x,eps15y,delta12x\n1,2,3\n", "delta12x: the column appears"),
+    "numbered_unknown": ("eps15y,delta12x.5\n1,2\n", "delta12x.5: unknown column"),
 }
 
 

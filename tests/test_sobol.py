@@ -35,7 +35,7 @@ def test_an_output_that_does_not_vary_is_left_out_and_the_others_ranked():
     assert list(indices) == ["y"]
     np.testing.assert_allclose(indices["y"]["ST"], ISHIGAMI["ST"], atol=0.02)
     flat = lambda u: {"flat": np.zeros(len(u))}  # noqa: E731
-    with pytest.raises(tolalloc.TolallocError, match="no output varies"):
+    with pytest.raises(tolalloc.TolallocError, match="^no output varies over the bands; nothing"):
         sobol_indices(["x1", "x2", "x3"], None, flat, 64)
 
 
