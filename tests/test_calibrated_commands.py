@@ -291,6 +291,25 @@ def test_review_says_what_calibration_buys(calibrated):
     assert review.to_dict()["calibration_buys"]["binds"][0] == "delta23sx"
 
 
+def test_a_source_s_drift_does_not_make_its_band_bind(write_study):
+    """eps15x's +-20 arcsec band is removed by the affine fit (0.063 px left, under 5 % of
+    the 2 px budget) while its 5 arcsec drift, never fitted, is 0.39 px: the drift column
+    once counted as the band's and listed eps15x as still binding."""
+    from tolalloc.report.review import run_review
+
+    text = CALIBRATED.read_text().replace(
+        'model = "affine"\n', 'model = "affine"\ndrift = { eps15x = 5 }\n', 1
+    )
+    study = tolalloc.load_study(write_study(text, "drift.toml"))
+    assert "eps15x" in study.calibration.drift
+    s = replace(study, allocation=replace(study.allocation, enabled=False))
+    buys = run_review(s, samples=2048, sobol_samples=64, seed=0).calibration_buys()
+    binds = {b[0] for b in buys["binds"]}
+    harmless = {h[0]: h for h in buys["harmless"]}
+    assert "eps15x" not in binds and "eps15x" in harmless
+    assert harmless["eps15x"][2] < 0.05 * 2.0 < harmless["eps15x"][1]  # calibrated, raw px
+
+
 def test_calibration_costs_raw_against_calibrated(study_text):
     """Sources affine calibration removes entirely: calibrated, nothing limits the bands
     but their upper bounds; raw, the 0.5 px budget does."""

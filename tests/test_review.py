@@ -301,3 +301,25 @@ def test_review_without_allocation(paper_text, tmp_path):
     page = Outline(review.to_html())
     assert "allocation" not in page.ids and {"summary", "sources", "montecarlo"} <= set(page.ids)
     assert "allocation" not in review.to_dict()
+
+
+def test_an_unverified_allocation_is_not_summarised_as_meeting_the_budget(review_html):
+    """The same review with its allocation's verdict turned (status unverified, the runs
+    undecided or failed, as a run that reached its maximum sample size is): the summary
+    and the runs' table say so; they once said "meets the budget" and "below target"."""
+    from dataclasses import replace
+
+    review, html, _ = review_html
+    a = review.allocation
+    assert a.status == "verified" and 'id="allocation-summary"' in html
+    assert "meets the budget at" in html
+    verdicts = ["undecided" if k % 2 == 0 else "fail" for k in range(len(a.attempts))]
+    runs = [replace(t, passed=False, decision=d) for t, d in zip(a.attempts, verdicts, strict=True)]
+    turned = replace(review, allocation=replace(a, status="unverified", attempts=runs))
+    page = turned.to_html()
+    summary = page.split('id="allocation-summary"')[1].split("</p>")[0]
+    assert "meets the budget" not in summary and "<b>unverified</b>" in summary
+    lo, hi = (f"{100 * v:.2f} %" for v in a.verdict_ci)
+    assert f"interval {lo} to {hi}" in summary
+    assert page.count(">undecided") == (len(runs) + 1) // 2  # the verification runs' table
+    assert page.count(">below target") == len(runs) // 2

@@ -155,7 +155,8 @@ class Review:
         ``share`` of the budget in that direction: it *still binds* when that
         error after calibration exceeds it in some direction, and calibration
         *makes it harmless* when the raw error exceeded it and the calibrated
-        one does not.
+        one does not. A source's drift (its own column of the calibration table)
+        is not its band and is left out, as in the sensitivity table.
 
         Parameters
         ----------
@@ -181,6 +182,7 @@ class Review:
             for k, r in sims.items()
         }
         t = self.calibration_terms
+        t = t[t.term != "drift"]  # a source's drift is not its band, and is never allocated
         per = t.groupby(["source", "direction"], sort=False)[["raw_band_px", "calibrated_band_px"]]
         per = per.max().unstack("direction")  # a profile: its largest term
         b = self.study.budget
