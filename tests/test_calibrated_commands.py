@@ -206,9 +206,9 @@ def test_sobol_outputs_are_the_calibrated_residual(study_text):
     [
         ("bogus", "expected one of"),
         ("polynomial", "polynomial:DEGREE"),
-        ("polynomial:1", "DEGREE >= 2"),
+        ("polynomial:1", "DEGREE 2 to 8"),
         ("affine:2", "only polynomial takes a degree"),
-        ("polynomial:40", "too few points"),
+        ("polynomial:9", "DEGREE 2 to 8"),  # as a study file's degree (it once took 10)
     ],
 )
 @pytest.mark.parametrize(

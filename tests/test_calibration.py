@@ -775,3 +775,16 @@ def test_removed_share(with_tolerances):
     assert 90 < removed[1, k] < 100
     k = names.index("delta56z")  # a y scale about the centre: an offset removes nothing
     assert removed[1, k] == pytest.approx(0.0, abs=1e-6)
+
+
+def test_with_model_takes_the_study_file_s_polynomial_degrees(paper):
+    """The API checks a polynomial's degree as the loader does (2 to 8), naming the argument."""
+    from tolalloc.errors import ParameterError
+    from tolalloc.study.calibration import MAX_DEGREE
+
+    assert MAX_DEGREE == 8
+    assert paper.with_calibration("polynomial", 2).calibration.degree == 2
+    for bad in (1, 9, 10, 2.0):
+        with pytest.raises(ParameterError, match="degree 2 to 8") as info:
+            paper.with_calibration("polynomial", bad)
+        assert info.value.parameter == "degree"

@@ -221,7 +221,7 @@ def _main(
 
 def parse_calibration(text: str) -> tuple[str, int]:
     """``MODEL`` or ``polynomial:DEGREE`` as ``(model, degree)``."""
-    from tolalloc.study.calibration import MODELS
+    from tolalloc.study.calibration import MAX_DEGREE, MODELS
 
     model, sep, degree = text.partition(":")
     if model not in MODELS:
@@ -232,9 +232,10 @@ def parse_calibration(text: str) -> tuple[str, int]:
         if sep:
             raise ParameterError("calibration", f"only polynomial takes a degree, got {text!r}")
         return model, 0
-    if not degree.isdigit() or int(degree) < 2:
+    if not degree.isdigit() or not 2 <= int(degree) <= MAX_DEGREE:
         raise ParameterError(
-            "calibration", f"expected polynomial:DEGREE with a whole DEGREE >= 2, got {text!r}"
+            "calibration",
+            f"expected polynomial:DEGREE with a whole DEGREE 2 to {MAX_DEGREE}, got {text!r}",
         )
     return model, int(degree)
 

@@ -50,11 +50,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from tolalloc.errors import StudyError
+from tolalloc.errors import ParameterError, StudyError
 from tolalloc.study.reader import Reader
 from tolalloc.study.tolerances import DEFAULTS, parse_tolerance, unknown_source
 
 MODELS = ("none", "offset", "rigid", "similarity", "affine", "polynomial")
+#: The highest total degree of a polynomial correction, in a study file and ``--calibration``.
+MAX_DEGREE = 8
 #: Models fitted to each image direction on its own, in that direction's units.
 PER_DIRECTION = ("none", "offset", "affine", "polynomial")
 #: Models fitted to both directions together, in object coordinates.
@@ -130,7 +132,12 @@ class Calibration:
         return np.vstack([P[:, 0], P[:, 1]])
 
     def with_model(self, model: str, degree: int = 0) -> Calibration:
-        """A copy fitting another model (``--calibration``); checks the target's rank."""
+        """A copy fitting another model (``--calibration``); checks the degree (a
+        polynomial's, 2 to :data:`MAX_DEGREE`, as a study file's) and the target's rank."""
+        if model == "polynomial" and not (isinstance(degree, int) and 2 <= degree <= MAX_DEGREE):
+            raise ParameterError(
+                "degree", f"expected a whole degree 2 to {MAX_DEGREE}, got {degree!r}"
+            )
         out = Calibration(
             model, degree, self.target_mm, self.target_given, self.target_noise_px,
             self.drift, self.measurands,
@@ -315,8 +322,8 @@ def _degree(r: Reader, t: dict, model: str) -> int:
             "[calibration] degree",
             f"expected a total degree of 2 or more (use 'offset' or 'affine' below), got {degree}",
         )
-    if degree > 8:
-        r.fail("[calibration] degree", f"expected a low degree (2 to 8), got {degree}")
+    if degree > MAX_DEGREE:
+        r.fail("[calibration] degree", f"expected a low degree (2 to {MAX_DEGREE}), got {degree}")
     return degree
 
 
