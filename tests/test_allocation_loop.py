@@ -155,6 +155,8 @@ def test_drawing_steps_default_to_1_um_and_1_arcsec_in_the_study_s_units(write_s
         write_study(text.replace("[allocation]", "[allocation]\nstep_linear = 5"))
     )
     assert given.allocation.step_linear == 5.0  # a step the study gives is its own units'
+    half = tolalloc.load_study(write_study(text.replace('angular = "arcsec"\n', ""), "h.toml"))
+    assert half.units["angular"] == "arcsec" and half.allocation.step_angular == 1.0  # default
 
 
 @pytest.mark.parametrize(

@@ -162,6 +162,7 @@ PROFILE_CASES = {
     "angle_beyond_45_deg": ("eps15y = [-1, 2e5]", "eps15y.band: expected at most 162000 arcsec"),
     "value_beyond_a_metre": ("delta12x = { value = -1.5e6 }", "delta12x.value: expected at most"),
     "huge_band": ("delta12x = 1e200", "got 1e+200"),
+    "max_beyond_a_metre": ("delta12x = { band = 10, max = 2e6 }", "delta12x.max: expected at"),
 }
 TABLES = {
     "short.csv": "position_mm,value\n0,1\n",
@@ -408,3 +409,13 @@ def test_raw_point_field_near_the_travel_end_loads(paper_text, write_study, cli)
     with pytest.raises(StudyError, match=r"\[calibration\] target.*outside the travel") as e:
         tolalloc.load_study(write_study(given, "g.toml"))
     assert "default target" not in str(e.value)  # a target the study gave is checked as given
+
+
+def test_a_band_of_exactly_a_metre_loads(paper_text, write_study):
+    """The limit itself is allowed: 1e6 um, and 45 degrees = 162000 arcsec."""
+    import tolalloc
+
+    text = re.sub(r"^delta12x = .*$", "delta12x = 1e6", paper_text, count=1, flags=re.M)
+    text = re.sub(r"^eps15y = .*$", "eps15y = 162000", text, count=1, flags=re.M)
+    study = tolalloc.load_study(write_study(text))
+    assert study.tolerances["delta12x"].upper == 1e6 and study.tolerances["eps15y"].upper == 162000
