@@ -513,7 +513,7 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     return remaining
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@nb.njit(**{**_HELPER, "fastmath": {"contract"}})
 def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, first, bracket):
     """:func:`_newton` for the points still unsolved after :data:`FAST_PASSES`, safeguarded.
 
@@ -525,7 +525,10 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
     known), and halves the bracket instead where the step would leave it, or the slope
     is not positive: a crossing between two evaluated positions is never lost,
     and the steps near it converge quadratically. The same tests decide when a point is
-    solved. Rare, so written for clarity: this loop need not vectorise.
+    solved. Rare, so written for clarity: this loop need not vectorise. Compiled on its
+    own with the machine's options (fused multiply-add): a point near its crossing takes
+    the very step :func:`_newton` would, to the bit (on the paper study 0.02 % of the
+    points take a fifth pass, their step being rounding noise above the tolerance).
     """
     remaining = 0
     inv_nominal = 1.0 / nominal
@@ -535,7 +538,7 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
     for j in range(W.shape[1]):
         if first:
             W[lo_row, j], W[hi_row, j] = -np.inf, np.inf
-        if not np.isnan(W[_QF, j]):
+        if W[_QF, j] == W[_QF, j]:  # solved (not NaN); np.isnan would cost compilation
             continue
         q = W[_Q, j]
         x, y, z, dx, dy, dz = _rail_vector(W, j, q, camera_side)
@@ -560,7 +563,7 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
         lo, hi = W[lo_row, j], W[hi_row, j]
         step = q + h  # a rising step stays on the crossing's side of q, so within an open end
         # A step onto an end already evaluated would repeat it: Newton's 2-cycles end here.
-        if np.isfinite(lo) and np.isfinite(hi) and not (rising and lo < step < hi):
+        if lo > -np.inf and hi < np.inf and not (rising and lo < step < hi):
             step = 0.5 * (lo + hi)
         W[_Q, j] = step
         remaining += 1
