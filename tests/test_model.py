@@ -511,6 +511,10 @@ def test_profile_kernel_on_a_rail_that_nearly_stops_the_scan(spec):
         lever = 400.0 - 105.0  # the rail's frame (z = 400 mm) over the object plane (105)
         rail.add_periodic(4, steep / (k * lever), rng.uniform(0, 2 * np.pi, n), 2.0)
     ex, ey = model.image_error(static, POINTS, rail)
+    for j in range(len(POINTS)):  # the bracketed passes too: a point's bits are its own
+        alone = model.image_error(static, POINTS[j : j + 1], rail)
+        np.testing.assert_array_equal(alone[0][:, 0], ex[:, j])
+        np.testing.assert_array_equal(alone[1][:, 0], ey[:, j])
     worst = 0.0
     for i in range(n):
 

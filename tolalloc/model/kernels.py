@@ -513,7 +513,7 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     return remaining
 
 
-@nb.njit(**{**_HELPER, "fastmath": {"contract"}})
+@nb.njit(**_HELPER)
 def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, first, bracket):
     """:func:`_newton` for the points still unsolved after :data:`FAST_PASSES`, safeguarded.
 
@@ -526,9 +526,9 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
     is not positive: a crossing between two evaluated positions is never lost,
     and the steps near it converge quadratically. The same tests decide when a point is
     solved. Rare, so written for clarity: this loop need not vectorise. Compiled on its
-    own with the machine's options (fused multiply-add): a point near its crossing takes
-    the very step :func:`_newton` would, to the bit (on the paper study 0.02 % of the
-    points take a fifth pass, their step being rounding noise above the tolerance).
+    own with plain roundings: with fused multiply-adds, LLVM's vectorised loop and its
+    scalar remainder fused different products, so a point's bits depended on how many
+    points shared the call (a test splits the field into runs of one point).
     """
     remaining = 0
     inv_nominal = 1.0 / nominal
