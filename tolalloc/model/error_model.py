@@ -186,10 +186,13 @@ class ErrorModel:
         n, m = errors.shape[0], len(imaging.px)
         out_x, out_y = (np.empty((n, m)), np.empty((n, m))) if out is None else out
 
+        unsolved = np.zeros(n, dtype=np.bool_)
+
         def rows(bounds):
             kernels.profile_image_error(
-                errors, frames, imaging, packed, MAX_PASSES, *bounds, out_x, out_y
-            )
+                errors, frames, imaging, packed, kernels.FAST_PASSES, *bounds, out_x, out_y,
+                unsolved,
+            )  # fmt: skip
 
         # Contiguous ranges of machines in threads (the kernel releases the GIL);
         # a machine's numbers do not depend on its range.
@@ -206,6 +209,12 @@ class ErrorModel:
             wait(others)  # no thread writes into the outputs once this returns or raises
         for done in others:
             done.result()
+        if unsolved.any():  # rare: a profile that nearly stops the scan; see the kernel
+            flagged = np.flatnonzero(unsolved)
+            kernels.profile_image_error(
+                errors, frames, imaging, packed, MAX_PASSES, flagged[0], flagged[-1] + 1,
+                out_x, out_y, unsolved, True,
+            )  # fmt: skip
         return out_x, out_y
 
     def _kernel(self, errors, points, x_ideal, y_ideal):

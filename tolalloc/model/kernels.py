@@ -229,8 +229,9 @@ MID_ANGLE = 0.125
 #: below this many rounding units of its camera x (see :func:`_newton`).
 CONVERGED_ULPS = 8.0
 #: Passes taken by the vectorised step (:func:`_newton`); a point still unsolved after
-#: them goes on by :func:`_newton_bracketed`. The paper's rail needs two.
-FAST_PASSES = 4
+#: them goes on by :func:`_newton_bracketed`, in a second call of the kernel. The paper's
+#: rail needs two, rarely five.
+FAST_PASSES = 8
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -527,8 +528,8 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
     and the steps near it converge quadratically. The same tests decide when a point is
     solved. Rare, so written for clarity: this loop need not vectorise. Compiled on its
     own with plain roundings: with fused multiply-adds, LLVM's vectorised loop and its
-    scalar remainder fused different products, so a point's bits depended on how many
-    points shared the call (a test splits the field into runs of one point).
+    scalar remainder could fuse different products, so that a point's bits would depend on
+    how many points share the call.
     """
     remaining = 0
     inv_nominal = 1.0 / nominal
@@ -571,7 +572,9 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
 
 
 @nb.njit(**{**_HELPER, "fastmath": {"contract"}})
-def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W, w8, ox, oy):
+def _profile_machine(
+    i, e, chain, img, rail, anchor, trig, other, rho, passes, W, w8, ox, oy, bracketed
+):
     """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
 
     Each point's crossing by Newton's method with the exact derivative, from its
@@ -614,10 +617,13 @@ def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W
         W[_Q, j], W[_ANCHOR, j], W[_QF, j] = q, anchor[j], np.nan
         W[_SIZE, j] = abs(x) + abs(y) + abs(z) + abs(q) + abs(a03)
     sa, sb = rail.s_scale, rail.s_offset
+    left = 0
     for it in range(passes):
         _evaluate(W, i, rail, other, it == 0)
         last = it == passes - 1
-        if it < FAST_PASSES:
+        if bracketed is None:  # pruned at compile time: no bracketed passes compiled in
+            left = _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, False)
+        elif it < FAST_PASSES:
             left = _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last)
         else:
             first, bracket = it == FAST_PASSES, _PER + 2 * P
@@ -632,10 +638,13 @@ def _profile_machine(i, e, chain, img, rail, anchor, trig, other, rho, passes, W
         u = W[_YF, j] / (W[_ZF, j] + f)
         ox[j] = -W[_QF, j] * d - x0 - x_ideal[j]
         oy[j] = f * u * (1.0 + k1 * u * u) - y_ideal[j]
+    return left
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
-def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, out_y):
+def profile_image_error(
+    errors, chain, img, rail, passes, start, stop, out_x, out_y, unsolved, bracketed=None
+):
     """Exact image error of machines ``start ... stop - 1`` with rail errors along the travel.
 
     The crossing by Newton's method with the exact derivative of the rail's errors
@@ -660,6 +669,15 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
         The machines (rows of ``errors``) to compute.
     out_x, out_y : (n, m)
         Receive ``err_x`` (object mm) and ``err_y`` (image-plane mm) in those rows.
+    unsolved : (n,) bool
+        Set where a machine has points unsolved after its passes (their errors NaN).
+    bracketed : None or True
+        None: the vectorised passes only (give ``passes`` = :data:`FAST_PASSES`),
+        points still unsolved left NaN and flagged in ``unsolved``. True: only the
+        flagged machines of the range, again, their points going on by bracketed passes
+        (:func:`_newton_bracketed`) after the same first ones: the same bits as one run
+        would give. A second compilation of the machine's function, made only when a
+        study first needs it, so that a first run compiles no bracketed passes.
     """
     m, P = img.px.shape[0], rail.kinds.shape[0]
     other = np.zeros(6, dtype=np.bool_)
@@ -679,7 +697,9 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
     W = np.empty((_PER + 2 * P + 2, m))  # the last two rows: the bracketed passes' bounds
     w8 = np.empty((8, 3, 4))
     for i in range(start, stop):
-        _profile_machine(
+        if bracketed is not None and not unsolved[i]:
+            continue
+        unsolved[i] = 0 < _profile_machine(
             i,
             errors[i],
             chain,
@@ -694,4 +714,5 @@ def profile_image_error(errors, chain, img, rail, passes, start, stop, out_x, ou
             w8,
             out_x[i],
             out_y[i],
+            bracketed,
         )
