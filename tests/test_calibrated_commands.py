@@ -124,6 +124,21 @@ def test_none_reproduces_the_raw_numbers_bit_for_bit(paper):
     assert "calibration" not in a
 
 
+def test_measurands_alone_leave_the_image_stacks_raw(paper, write_study):
+    """A [[measurand]] (or --calibration none on a calibrated study) fits nothing: the image
+    stacks are the raw study's, bit for bit. They once came from the profile-term expansion
+    of the calibrated path (worst case 7.1682 against 7.1637 px)."""
+    from tolalloc.analysis.montecarlo import _first_order
+
+    raw = _first_order(paper)
+    measured = tolalloc.load_study(write_study(paper.path.read_text() + SPAN, "m.toml"))
+    assert C.is_calibrated(measured.calibration) and len(measured.calibration.measurands) == 1
+    got = _first_order(measured)
+    for key in ("wc_px", "rss_px", "bender_px"):
+        np.testing.assert_array_equal(got[key], raw[key])
+    assert got["length_rss_um"].shape == (1,) and got["length_rss_um"][0] > 0
+
+
 def test_calibrated_spread_matches_the_first_order(calibrated):
     # The exact-model Monte Carlo residual against the projected first-order
     # variance (bands, profile terms, target noise), point by point.

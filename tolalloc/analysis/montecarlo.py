@@ -437,6 +437,11 @@ def _first_order(study: Study, max_memory: int | None = None) -> dict:
         return {k: v.max(axis=1) for k, v in stacks(study, max_memory=max_memory).items()}
     out = calibrated_stacks(study, max_memory=max_memory)
     lengths = out.pop("length_rss_um")
+    cal = study.calibration
+    if cal.model == "none" and not cal.drift:
+        # Nothing fitted and nothing added (measurands alone, or --calibration none): the
+        # image's stacks are the raw ones, same bits, not the profile-term expansion's.
+        out = stacks(study, max_memory=max_memory)
     return {k: v.max(axis=1) for k, v in out.items()} | {"length_rss_um": lengths}
 
 
