@@ -448,3 +448,23 @@ def test_check_parent_says_what_changed_in_full(paper_text, tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert check_parent(b, warn=False) == ("missing", missing)
+
+
+def test_only_the_study_s_own_revision_is_a_name_suffix(tmp_path):
+    """``scanner_review`` (revision A) once counted as revision "iew" of ``scanner``: its
+    next revision was named ``scanner_revC`` and took a letter of the other study's."""
+    from tolalloc.study.revisions import base_name, revision_target
+
+    assert base_name("paper_revC", "C") == "paper"
+    assert base_name("scanner_review", "A") == "scanner_review"
+    assert base_name("scanner_rev_x", "A") == "scanner_rev_x"
+    assert base_name("_revB", "B") == "_revB"  # never an empty base
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "scanner_revB.toml").write_text('[study]\nname = "scanner_revB"\nrevision = "B"\n')
+    parent = _parent(tmp_path / "a", name="scanner_review", revision="A")
+    path, rev = revision_target(parent, f"{out}/")
+    assert (path.name, rev) == ("scanner_review_revB.toml", "B")
+    other = _parent(tmp_path / "b", name="scanner", revision="A")
+    path, rev = revision_target(other, f"{out}/")
+    assert (path.name, rev) == ("scanner_revC.toml", "C")  # B is taken by scanner's own

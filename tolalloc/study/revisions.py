@@ -41,13 +41,12 @@ def next_revision(rev: str) -> str:
     return f"{rev}.1"
 
 
-#: A study name's revision suffix: ``line_scan_paper_revC`` is revision C of ``line_scan_paper``.
-_REV_SUFFIX = re.compile(r"_rev[A-Za-z0-9.]+$")
-
-
-def base_name(name: str) -> str:
-    """A study's name without its revision suffix (``paper_revC`` -> ``paper``)."""
-    return _REV_SUFFIX.sub("", name)
+def base_name(name: str, revision: str) -> str:
+    """A study's name without its revision suffix: ``paper_revC`` of revision C is
+    ``paper``. Only the study's own revision is a suffix, so that ``scanner_review`` (of
+    revision A) is a name of its own, not revision "iew" of ``scanner``."""
+    suffix = f"_rev{revision}"
+    return name[: -len(suffix)] if name.endswith(suffix) and len(name) > len(suffix) else name
 
 
 def revision_target(parent, out) -> tuple[Path, str]:
@@ -90,7 +89,7 @@ def revision_target(parent, out) -> tuple[Path, str]:
             )
         check_output_path(out, overwrite=False, parameter="out")  # before reading siblings
     folder = out if folder_given else out.parent
-    base = base_name(parent.name)
+    base = base_name(parent.name, parent.revision)
     try:
         taken = {parent.revision} | _revisions_of(base, {folder, parent.path.parent})
         rev = next_revision(parent.revision)
@@ -118,8 +117,11 @@ def _revisions_of(base: str, folders) -> set[str]:
                 meta = tomllib.loads(path.read_text(encoding="utf-8")).get("study", {})
             except (OSError, UnicodeDecodeError, tomllib.TOMLDecodeError):
                 continue  # not a study: it takes no name
-            if isinstance(meta, dict) and base_name(str(meta.get("name", ""))) == base:
-                taken.add(str(meta.get("revision", "A")))
+            if not isinstance(meta, dict):
+                continue
+            revision = str(meta.get("revision", "A"))
+            if base_name(str(meta.get("name", "")), revision) == base:
+                taken.add(revision)
     return taken
 
 
@@ -132,7 +134,7 @@ def revision_text(result, out: Path, revision: str | None = None) -> str:
     parent = result.parent
     doc = tomlkit.parse(parent.path.read_text())
     rev = next_revision(parent.revision) if revision is None else revision
-    doc["study"]["name"] = f"{base_name(parent.name)}_rev{rev}"
+    doc["study"]["name"] = f"{base_name(parent.name, parent.revision)}_rev{rev}"
     doc["study"]["revision"] = rev
     doc["study"]["parent"] = os.path.relpath(parent.path.resolve(), out.resolve().parent)
     doc["budget"]["x_px"], doc["budget"]["y_px"] = result.budget_px
