@@ -154,7 +154,15 @@ def test_allocate_json_and_revision(cli, paper, tmp_path):
     )  # k of the machines run
     rev = tolalloc.load_study(out)
     assert rev.record["verified_samples"] == d["verified_samples"] and rev.record["samples"] == 4096
-    assert rev.record["verdict_ci"] == d["verdict_ci"]
+    assert rev.record["verdict_ci"] == d["verdict_ci"] and rev.record["status"] == "verified"
+    # The revision reproduces its verified yield on the seed its final run used (recorded
+    # as text: derived seeds use 64 bits); the allocation's own seed (0) did not.
+    from tolalloc.analysis.montecarlo import simulate
+
+    seed = int(rev.record["verified_seed"])
+    assert seed == d["verified_seed"] == last["seed"] and seed != 0
+    again = simulate(rev, d["verified_samples"], seed)
+    assert again.yield_ == d["verified_yield"] and list(again.yield_ci) == d["yield_ci"]
     assert rev.revision == "B" and rev.parent_path.resolve() == paper.path.resolve()
     assert rev.record["parent_sha256"] == paper.sha256 and rev.record["method"] == "rss"
     assert rev.record["verified_yield"] == d["verified_yield"] and rev.budget.x_px == 0.8

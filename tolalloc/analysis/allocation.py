@@ -105,6 +105,11 @@ class AllocationResult:
     samples, seed : int
         The least maximum of machines a verification run may reach (its plan may
         allow more, and a sequential run stops once sure), and their seed.
+    verified_seed : int or None
+        The seed the final verification ran on (derived from ``seed``): ``simulate`` of
+        the revision with it and :attr:`verified_samples` machines gives
+        ``verified_yield`` again (the sequential method; importance sampling pools
+        several runs).
     verdict_ci : (float, float)
         The yield interval the final verdict was read from: the sequential test's
         anytime-valid one, or importance sampling's (``yield_ci`` is the plain 95 %
@@ -136,6 +141,7 @@ class AllocationResult:
     seed: int = 0
     solve_s: float = 0.0
     verdict_ci: tuple = ()
+    verified_seed: int | None = None
 
     @property
     def verified_yield(self):
@@ -203,6 +209,7 @@ class AllocationResult:
             "samples": self.samples,
             "verified_samples": self.verified_samples,
             "verdict_ci": list(self.verdict_ci),
+            "verified_seed": self.verified_seed,
             "seed": self.seed,
         }
 
@@ -317,6 +324,7 @@ def allocate(
         seed=seed,
         solve_s=verifier.solve_s,
         verdict_ci=tuple(float(v) for v in final.interval),
+        verified_seed=None if final.seed is None else int(final.seed),
     )
 
 

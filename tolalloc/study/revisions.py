@@ -187,12 +187,15 @@ def _record(result, parent):
         "budget_y_px": result.budget_px[1],
         "yield_target": result.yield_target,
         "cost": round(result.cost, 6),
+        "status": result.status,  # "unverified": the final run did not decide it meets the target
         "verified_yield": result.verified_yield,
         "yield_ci": list(result.yield_ci),
         "samples": result.samples,
         "verified_samples": result.verified_samples,
         "verdict_ci": list(result.verdict_ci),
         "seed": result.seed,
+        # a string: derived seeds use all 64 bits, beyond TOML's signed integers
+        "verified_seed": "" if result.verified_seed is None else str(result.verified_seed),
         "surrogate_scale": result.surrogate_scale,
         "tolalloc_version": __version__,
     }
