@@ -169,6 +169,41 @@ def test_diff_sees_centre_distribution_lock_bounds_and_cost(with_tolerances):
     assert (df.loc[["delta12x", "eps15y", "delta56x", "eps56y"], "cost_change"] == 0).all()
 
 
+def test_diff_names_a_moved_drawing_and_not_a_cost_redrawn_in_other_units(with_tolerances):
+    """Which drawing a band is on is part of the loop: a changed drawing, description or note
+    is listed (they were reported "same"); the same cost written in um instead of mm
+    (B = 0.01 mm against B = 10 um, reciprocal) is not a cost change (it was listed)."""
+    from tolalloc.study.revisions import diff
+
+    cost_mm = ', cost = { model = "reciprocal", B = 0.01 }'
+    a = with_tolerances(
+        f'delta12x = {{ band = 0.01, drawing = "LS-1200"{cost_mm} }}\n'
+        'eps15y = { band = 20, description = "flatness of the face" }\n'
+        'delta56x = { band = 0.005, note = "shimmed" }\n',
+        "a.toml",
+        replace=[('linear = "um"', 'linear = "mm"')],
+    )
+    b = with_tolerances(
+        'delta12x = { band = 10, drawing = "LS-1201", cost = { model = "reciprocal", B = 10 } }\n'
+        'eps15y = { band = 20, description = "parallelism of the face" }\n'
+        "delta56x = 5\n",
+        "b.toml",
+    )
+    df = diff(a, b, check=False).set_index("name")
+    assert df.loc["delta12x", "details"] == 'drawing "LS-1200" -> "LS-1201"; unit mm -> um'
+    assert df.loc["delta12x", "cost_change"] == pytest.approx(0.0, abs=1e-12)
+    assert df.loc["eps15y", "details"] == (
+        'description "flatness of the face" -> "parallelism of the face"'
+    )
+    # the default B = 10 per drawing unit is a real change once the unit is: 10/0.005 -> 10/5
+    assert df.loc["delta56x", "details"] == (
+        "cost reciprocal(A = 0, B = 10) per mm -> reciprocal(A = 0, B = 10) per um; "
+        'note "shimmed" -> none; unit mm -> um'
+    )
+    assert df.loc["delta56x", "cost_change"] == pytest.approx(10 / 5 - 10 / 0.005)
+    assert (df.loc[["delta12x", "eps15y", "delta56x"], "change"] == "changed").all()
+
+
 def test_diff_of_two_machines_lists_what_each_lacks(paper_text, write_study, cli):
     """Joint 34 renamed 37 and the linear unit in mm: six sources removed, six added,
     the others compared in the new unit; no NaN in the table or the JSON."""
@@ -188,7 +223,10 @@ def test_diff_of_two_machines_lists_what_each_lacks(paper_text, write_study, cli
     np.testing.assert_allclose(df.loc[new, COSTS].to_numpy(float), [[0.0, 1.0, 1.0]] * 6)
     assert df.loc["delta12x", "old_band"] == pytest.approx(0.01)  # 10 um, in mm
     assert df.loc["delta12x", "change"] == "changed"
-    assert df.loc["delta12x", "details"] == "unit um -> mm"
+    # the default cost, B = 10 per drawing unit, prices the same band 1000x higher in mm
+    assert df.loc["delta12x", "details"] == (
+        "cost reciprocal(A = 0, B = 10) per um -> reciprocal(A = 0, B = 10) per mm; unit um -> mm"
+    )
     assert df.loc["eps12x", "change"] == "same" and df.loc["eps12x", "unit"] == "arcsec"
     assert not df[COSTS].isna().any(axis=None) and len(df) == 36 + 6
     shown = cli("diff", a, b)

@@ -338,8 +338,9 @@ def test_the_diff_of_two_machines_in_other_units(paper_text, write_study):
     ]
     assert df.loc["delta37x", "details"] == "not a source of the old machine"
     assert df.loc["delta34x", "details"] == "not a source of the new machine"
-    assert df.loc["delta12x", "details"] == "min 0.002 -> 0.001; unit um -> mm"
-    assert df.loc["delta56x", "details"] == "unit um -> mm"
+    per = "cost reciprocal(A = 0, B = 10) per um -> reciprocal(A = 0, B = 10) per mm"
+    assert df.loc["delta12x", "details"] == f"min 0.002 -> 0.001; {per}; unit um -> mm"
+    assert df.loc["delta56x", "details"] == f"{per}; unit um -> mm"
     assert df.loc["delta56x", "old_band"] == pytest.approx(0.0065)
 
 

@@ -19,6 +19,7 @@ from tolalloc.files import check_output_path, write_atomic
 from tolalloc.study import units as u
 from tolalloc.study.loader import REVISION_KEYS
 from tolalloc.study.steps import decimals
+from tolalloc.study.types import NOTE_KEYS
 from tolalloc.study.units import source_kind
 from tolalloc.version import __version__
 
@@ -352,9 +353,27 @@ def _details(a, b, name, ta, tb, k):
         if not _equal(x, y):
             out.append(f"{label} {_text(x)} -> {_text(y)}")
     ca, cb = a.cost_of(name), b.cost_of(name)
-    if ca != cb:
-        out.append(f"cost {_cost_text(ca)} -> {_cost_text(cb)}")
+    if not _same_cost(ca, cb, k, (ta.half_width, tb.half_width / k)):
+        ua, ub = a.drawing_units(name), b.drawing_units(name)
+        per = (f" per {ua}", f" per {ub}") if ua != ub else ("", "")  # its B is per unit
+        out.append(f"cost {_cost_text(ca)}{per[0]} -> {_cost_text(cb)}{per[1]}")
+    for key in NOTE_KEYS:  # the drawing a band is on is what the engineer changes
+        x, y = getattr(ta, key), getattr(tb, key)
+        if x != y:
+            out.append(f"{key} {_quoted(x)} -> {_quoted(y)}")
     return out
+
+
+def _same_cost(ca, cb, k, bands) -> bool:
+    """Whether two cost models price the same: equal, or equal once a's drawing unit is b's
+    (``k`` of b's units per a's), at each half-width of ``bands`` (a's units)."""
+    if ca == cb and k == 1.0:
+        return True
+    return all(_equal(float(ca.value(t)), float(cb.value(t * k))) for t in bands if t > 0)
+
+
+def _quoted(v) -> str:
+    return "none" if v is None else f'"{v}"'
 
 
 def _equal(x, y) -> bool:
