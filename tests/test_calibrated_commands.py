@@ -137,6 +137,15 @@ def test_measurands_alone_leave_the_image_stacks_raw(paper, write_study):
     for key in ("wc_px", "rss_px", "bender_px"):
         np.testing.assert_array_equal(got[key], raw[key])
     assert got["length_rss_um"].shape == (1,) and got["length_rss_um"][0] > 0
+    # a fitted model keeps the calibrated path's stacks: the residual's, well below raw
+    from tolalloc.analysis.stacks import calibrated_stacks
+
+    fitted = measured.with_calibration("affine")
+    residual = _first_order(fitted)
+    np.testing.assert_array_equal(
+        residual["rss_px"], calibrated_stacks(fitted)["rss_px"].max(axis=1)
+    )
+    assert np.all(residual["rss_px"] < raw["rss_px"])
 
 
 def test_calibrated_spread_matches_the_first_order(calibrated):
