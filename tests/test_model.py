@@ -44,6 +44,19 @@ def as_chain(spec):
     return Chain(object=joints(spec["object"]), camera=joints(spec["camera"]))
 
 
+def _errors_along_rail(static, rail, cols, i):
+    """Machine ``i``'s error vector at rail position ``q``: its static errors with the
+    rail's six, as ``rail`` gives them there, added at ``cols`` (for the reference)."""
+    n = len(static)
+
+    def errors_at(q):
+        e = static[i].copy()
+        e[cols] += [np.broadcast_to(c, (n, 1))[i, 0] for c in rail(np.full((n, 1), q))]
+        return e
+
+    return errors_at
+
+
 def random_errors(rng, n, S, linear=0.05, angular=1e-3):
     scale = np.tile([linear] * 3 + [angular] * 3, S // 6)
     return rng.uniform(-1, 1, size=(n, S)) * scale
@@ -150,11 +163,7 @@ def test_rail_profile_on_a_camera_that_rides_the_rail():
     rail.add_constant(5, np.full(n, 1e-4))
     ex, ey = model.image_error(static, POINTS, rail)
     for i in range(n):
-
-        def errors_at(q, i=i):
-            e = static[i].copy()
-            e[cols] += [np.broadcast_to(c, (n, 1))[i, 0] for c in rail(np.full((n, 1), q))]
-            return e
+        errors_at = _errors_along_rail(static, rail, cols, i)
 
         for j, p in enumerate(POINTS):
             rx, ry = reference.image_error(CAMERA_RIDES, (72.0, 8.64e-3), errors_at, p, S)
@@ -517,11 +526,7 @@ def test_profile_kernel_on_a_rail_that_nearly_stops_the_scan(spec):
         np.testing.assert_array_equal(alone[1][:, 0], ey[:, j])
     worst = 0.0
     for i in range(n):
-
-        def errors_at(q, i=i):
-            e = static[i].copy()
-            e[cols] += [np.broadcast_to(c, (n, 1))[i, 0] for c in rail(np.full((n, 1), q))]
-            return e
+        errors_at = _errors_along_rail(static, rail, cols, i)
 
         for j, p in enumerate(POINTS):
             q = reference.crossing(spec, errors_at, p)
