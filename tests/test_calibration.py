@@ -17,6 +17,7 @@ import pytest
 import scipy.linalg
 from scipy import optimize, stats
 
+import tolalloc
 from tolalloc.analysis import calibration as C
 from tolalloc.analysis.sampling import InputSpace
 from tolalloc.errors import StudyError
@@ -210,6 +211,29 @@ def test_with_model_checks_rank(paper):
     assert cal.with_model("affine").n_parameters == 6
     with pytest.raises(StudyError, match="12 parameters"):
         cal.with_model("polynomial", 2)
+
+
+def test_a_target_on_a_line_of_the_image_only_is_refused(paper, paper_text, write_study):
+    """Collinear on the image, where the affine fit is made, but not on the object."""
+    X = np.array([-60.0, -20.0, 20.0, 60.0])
+    Y = [optimize.brentq(lambda y, x=x: ideal_image(paper, [[x, y]])[0, 1] - 0.2 * x, -99, 99)
+         for x in X]  # fmt: skip
+    pts = np.column_stack([X, Y])
+    image = ideal_image(paper, pts)
+    np.testing.assert_allclose(image[:, 1], 0.2 * image[:, 0], atol=1e-12)
+    s = np.linalg.svd(np.column_stack([np.ones(4), X, Y]), compute_uv=False)
+    assert s[-1] / s[0] > 1e-6  # a clear triangle on the object: its own check passes
+    assert parse(paper, {"model": "affine", "target": {"points": pts.tolist()}})
+    table = f"\n[calibration]\ntarget = {{ points = {pts.tolist()} }}\n"
+    with pytest.raises(StudyError) as info:
+        tolalloc.load_study(write_study(paper_text + table + 'model = "affine"\n'))
+    assert info.value.key == "[calibration] target"
+    assert "on the image" in info.value.detail and "2 of the 3" not in info.value.detail
+    assert "determine only 4 of the 6" in info.value.detail
+    raw = tolalloc.load_study(write_study(paper_text + table, "raw.toml"))
+    with pytest.raises(StudyError, match="on the image"):
+        raw.with_calibration("affine")
+    assert raw.with_calibration("rigid").calibration.n_parameters == 3  # fitted on the object
 
 
 # ----------------------------------------------------------------- geometry

@@ -38,10 +38,11 @@ Drift bands are drawn independently of the calibrated machine: the calibration
 sees the machine without its drift, the inspection sees both. They apply to
 sources constant along the rail, are never allocated, and use the budget.
 
-This module only needs numpy: the geometric rank check works on the target's
-object coordinates, whose degeneracies (too few points, collinear points,
-points on a conic for degree 2) are those of the image layout too, the ideal
-camera mapping object to image one to one.
+This module only needs numpy: its geometric rank check works on the target's
+object coordinates (too few points, collinear points, points on a conic for
+degree 2). The loader repeats it on the target's ideal image, where the
+per-direction models are fitted: the distortion maps a line of the object to a
+curve of the image and back, so either can be degenerate alone.
 """
 
 from __future__ import annotations
@@ -239,12 +240,18 @@ def stacked_design(model: str, degree: int, coords, frame) -> np.ndarray:
     return np.block([[D, Z], [Z, D]])
 
 
-def rank_problem(cal: Calibration) -> str | None:
-    """Why the target cannot determine the correction, or None if it can."""
+def rank_problem(cal: Calibration, image=None) -> str | None:
+    """Why the target cannot determine the correction, or None if it can.
+
+    ``image`` (m, 2), the target's ideal image (x object mm, y image mm), is where the
+    per-direction models are fitted: the camera's distortion bends a line of the
+    object, so points on a line of one are not on a line of the other. Without it
+    the check is on the object coordinates (all a study file's parser knows).
+    """
     p = cal.n_parameters
     if p == 0:
         return None
-    T = cal.target_mm
+    T = cal.target_mm if image is None or cal.model in COUPLED else np.asarray(image)
     A = stacked_design(cal.model, cal.degree, T, normalisation(cal.model, T))
     s = np.linalg.svd(A, compute_uv=False)
     rank = int(np.sum(s > RANK_RCOND * s[0])) if s.size else 0

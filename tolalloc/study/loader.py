@@ -25,7 +25,7 @@ from tolalloc.model.chain import Chain, Joint
 from tolalloc.model.error_model import ErrorModel
 from tolalloc.model.resolution import periodic_resolution_warnings
 from tolalloc.study import units as u
-from tolalloc.study.calibration import Calibration, parse_calibration
+from tolalloc.study.calibration import Calibration, parse_calibration, rank_problem
 from tolalloc.study.costs import CostModel
 from tolalloc.study.reader import Reader
 from tolalloc.study.steps import SERIES
@@ -734,3 +734,8 @@ def _check_target(r: Reader, study: Study):
     cal = study.calibration
     if cal.target_given or cal.n_parameters:
         _check_points(r, study, "[calibration] target", cal.target_mm, not cal.target_given)
+    if cal.n_parameters:
+        x_img, y_img = study.model.image(np.zeros((1, len(study.sources))), cal.target_mm)
+        problem = rank_problem(cal, np.column_stack([x_img[0], y_img[0]]))
+        if problem:
+            r.fail("[calibration] target", f"on the image: {problem}")
