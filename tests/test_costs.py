@@ -7,7 +7,7 @@ import cvxpy as cp
 import numpy as np
 import pytest
 
-from tolalloc.errors import TolallocError
+from tolalloc.errors import ParameterError, TolallocError
 from tolalloc.study.costs import CostModel
 
 T = np.array([0.5, 1.0, 7.3, 40.0])
@@ -67,7 +67,7 @@ def test_a_sources_cost_falls_back_to_its_kinds_table(with_tolerances):
     assert study.cost_of("eps15y").value(10.0) == pytest.approx(1.0)  # [costs.angular]: 10 / T
     assert study.cost() == pytest.approx(3.0 * (1.0 + 8.0 / 100.0) + 1.0)
     assert study.cost({"delta12x": 2.0}) == pytest.approx(3.0 * 3.0 + 1.0)
-    with pytest.raises(KeyError, match="delta56x"):
+    with pytest.raises(ParameterError, match="delta56x has no band"):
         study.cost({"delta56x": 2.0})  # no band in this study: nothing to price
 
 

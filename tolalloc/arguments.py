@@ -7,6 +7,7 @@ The checks reject what would otherwise be silently reinterpreted: ``True`` as
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 from collections.abc import Callable, Iterable
@@ -95,10 +96,23 @@ def flag(parameter: str, value) -> bool:
     return bool(value)
 
 
-def callback(parameter: str, value) -> Callable | None:
-    """None or a callable."""
-    if value is not None and not callable(value):
+def callback(parameter: str, value, arity: int = 2) -> Callable | None:
+    """None or a callable that takes ``arity`` positional arguments (checked where its
+    signature can be read), so that a wrong one fails before the run, not after a block."""
+    if value is None:
+        return None
+    if not callable(value):
         raise ParameterError(parameter, f"expected a function or None, got {value!r}")
+    try:
+        signature = inspect.signature(value)
+    except (TypeError, ValueError):  # a builtin without a readable signature
+        return value
+    try:
+        signature.bind(*range(arity))
+    except TypeError:
+        raise ParameterError(
+            parameter, f"expected a function of {arity} argument(s), got one of {signature}"
+        ) from None
     return value
 
 

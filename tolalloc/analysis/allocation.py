@@ -181,6 +181,7 @@ class AllocationResult:
         return pd.DataFrame(rows)
 
     def to_dict(self) -> dict:
+        """The allocation as ``allocate --json`` prints it (JSON types only)."""
         return {
             "status": self.status,
             "method": self.method,

@@ -69,7 +69,7 @@ class LocalBackend:
                 yield futures.popleft().result()
 
     def close(self):
-        pass
+        """Nothing to release: each run's threads end with it."""
 
 
 class DaskBackend:
@@ -190,6 +190,7 @@ class DaskBackend:
         return self._ship(study)
 
     def close(self):
+        """Close the client, and the local cluster if this backend started one."""
         self.client.close()
         if self.cluster is not None:
             self.cluster.close()

@@ -43,6 +43,16 @@ def scalable_sources(study) -> list[str]:
     ]
 
 
+def _listed(parameter: str, values) -> list:
+    """``values`` as a non-empty list; a lone string or number is refused, not iterated."""
+    if isinstance(values, str | bytes | dict) or not hasattr(values, "__iter__"):
+        raise ParameterError(parameter, f"expected a list, got {values!r}")
+    values = list(values)
+    if not values:
+        raise ParameterError(parameter, "expected at least one entry, got none")
+    return values
+
+
 def yield_against_band(
     study,
     sources: list[str] | None = None,
@@ -79,11 +89,13 @@ def yield_against_band(
     arguments.study(study)
     samples = arguments.sample_count("samples", samples)
     seed = arguments.seed("seed", seed)
-    factors = np.array([arguments.positive_number("factors", float(k)) for k in factors])
+    factors = np.array(
+        [arguments.positive_number("factors", k) for k in _listed("factors", factors)]
+    )
     allowed = scalable_sources(study)
     if sources is None:
         sources = _ranked(study, allowed)[: arguments.positive_int("top", top)]
-    for name in sources:
+    for name in _listed("sources", sources):
         if name not in allowed:
             raise ParameterError(
                 "sources", f"{name!r} is not a random constant source of this study"

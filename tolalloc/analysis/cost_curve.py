@@ -48,7 +48,8 @@ def sweep(
     Raises
     ------
     ParameterError
-        A budget that is not positive, ``high <= low``, ``n < 2`` or an unknown method.
+        A budget that is not positive, ``high <= low``, ``n < 2``, an unknown method or
+        a ``reuse`` that is not a bool.
     """
     arguments.study(study)
     low = arguments.positive_number("low", low, " of px")
@@ -57,6 +58,7 @@ def sweep(
         raise ParameterError("high", f"expected a budget above low ({low:g} px), got {high:g}")
     if arguments.positive_int("n", n) < 2:
         raise ParameterError("n", f"expected at least 2 budgets, got {n!r}")
+    reuse = arguments.flag("reuse", reuse)
     method = study.allocation.method if method is None else method  # Stackup.of checks it
     stack = Stackup.of(study, method, study.allocation.coverage)
     rows, surrogate, t0 = [], None, time.perf_counter()

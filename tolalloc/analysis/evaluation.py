@@ -27,6 +27,7 @@ from numpy.typing import ArrayLike
 
 from tolalloc import arguments
 from tolalloc.analysis.calibration import Correction, to_pixels
+from tolalloc.analysis.points import check_points
 from tolalloc.errors import ParameterError, StudyError
 from tolalloc.model.profiles import RailProfiles
 from tolalloc.study.csvio import check_columns, read_numeric_csv
@@ -70,6 +71,8 @@ def evaluate(study: Study, errors: pd.DataFrame, points: ArrayLike | None = None
         study's calibration: the fit's residual at the target, the calibrated
         error at the points.
     """
+    if not isinstance(errors, pd.DataFrame):  # not an iterable of chunks, as below
+        raise ParameterError("errors", f"expected a DataFrame, got {type(errors).__name__}")
     return pd.concat(list(evaluate_blocks(study, errors, points)), ignore_index=True)
 
 
@@ -112,7 +115,14 @@ def evaluate_blocks(
             study.calibration, study.model, np.vstack([study.calibration.target_mm, points])
         )
         block = max(1, block * len(points) // len(fit.judged.points))
-    chunks = [errors] if isinstance(errors, pd.DataFrame) else errors
+    if isinstance(errors, pd.DataFrame):
+        chunks = [errors]
+    elif isinstance(errors, Iterable) and not isinstance(errors, str | bytes | dict):
+        chunks = errors
+    else:
+        raise ParameterError(
+            "errors", f"expected a DataFrame or DataFrames, got {type(errors).__name__}"
+        )
     first = 1
     for chunk in chunks:
         values = _error_values(study, chunk)
@@ -236,50 +246,6 @@ def _error_values(study, errors) -> np.ndarray:
     if not np.all(np.isfinite(values)):
         raise ParameterError("errors", "expected finite numbers (no NaN or inf)")
     return values
-
-
-def check_points(study: Study, points: ArrayLike, path: str | None = None) -> np.ndarray:
-    """Object points checked as the loader checks ``[field]``.
-
-    Parameters
-    ----------
-    study : Study
-        The loaded study.
-    points : array_like, shape (m, 2)
-        Object points, mm.
-    path : str, optional
-        The file they came from: a fault is then a StudyError naming it.
-
-    Returns
-    -------
-    ndarray, shape (m, 2)
-        The points, as floats.
-
-    Raises
-    ------
-    ParameterError or StudyError
-        A point nearer than the focal length to the camera, or scanned at a
-        rail position outside the rail's travel.
-    """
-    P = arguments.points("points", points)
-    q, _, z_c = study.model.camera_points(np.zeros((1, len(study.sources))), P)
-    f = study.camera.focal_length_mm
-    rail = study.chain.rail_joint
-    lo, hi = rail.travel_mm
-    message = None
-    if np.any(z_c + f >= 0):
-        message = f"every point must lie more than the focal length ({f} mm) below the camera"
-    elif q.min() < lo or q.max() > hi:
-        i = int(np.argmax((q[0] < lo) | (q[0] > hi)))
-        message = (
-            f"point {i + 1} ({P[i, 0]:g}, {P[i, 1]:g}) mm is scanned at rail position "
-            f"{q[0, i]:g} mm, outside the travel [{lo:g}, {hi:g}] of {rail.name}"
-        )
-    if message is None:
-        return P
-    if path is not None:
-        raise StudyError(message, path)
-    raise ParameterError("points", message)
 
 
 def read_errors(study, path) -> pd.DataFrame:

@@ -28,7 +28,7 @@ from tolalloc.analysis.backends import LocalBackend, check_backend
 from tolalloc.analysis.sampling import InputSpace, Machines, space_for
 from tolalloc.analysis.stacks import calibrated_stacks, stacks, target_bytes
 from tolalloc.analysis.streaming import HIST_BINS, Moments, block_points, histogram, point_slices
-from tolalloc.errors import StudyError
+from tolalloc.errors import ParameterError, StudyError
 
 if TYPE_CHECKING:
     from tolalloc.analysis.backends import DaskBackend
@@ -142,19 +142,37 @@ def points_per_block(
     ------
     ParameterError
         (``max_memory``) Even the smallest run of points would exceed the limit:
-        the message gives the memory needed and the limit.
+        the message gives the memory needed and the limit. (``workers``) It would
+        not with one block at a time.
     """
     limit = arguments.memory("max_memory", max_memory)
     calibrated = calibration.is_calibrated(study.calibration)
     m = len(study.field_mm)
-    kept = KEPT_BYTES["per_block"] * (2 * concurrent + 1) + KEPT_BYTES["fixed"]
-    kept += _correction_bytes(study) if calibrated else 0
-    work = WORK_BYTES["calibrated" if calibrated else "raw"] * machines * concurrent
     base = BASE_BYTES + (target_bytes(study) if calibrated else 0)
     what = "a Monte Carlo run"
     if calibrated and study.calibration.n_parameters:
         what = f"a calibrated Monte Carlo run (target of {len(study.calibration.target_mm)} points)"
-    return block_points(m, limit, work, kept, base, what)
+
+    def fit(blocks):
+        kept = KEPT_BYTES["per_block"] * (2 * blocks + 1) + KEPT_BYTES["fixed"]
+        kept += _correction_bytes(study) if calibrated else 0
+        work = WORK_BYTES["calibrated" if calibrated else "raw"] * machines * blocks
+        return block_points(m, limit, work, kept, base, what)
+
+    try:
+        return fit(concurrent)
+    except ParameterError as exc:
+        if concurrent == 1:
+            raise
+        try:
+            fit(1)
+        except ParameterError:
+            raise exc from None
+        raise ParameterError(  # one block at a time would fit: the workers are the cause
+            "workers",
+            f"{concurrent} workers computing a block each: {exc.detail}; use fewer workers "
+            "or a larger max_memory",
+        ) from None
 
 
 def _correction_bytes(study) -> int:

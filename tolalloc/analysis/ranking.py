@@ -272,7 +272,7 @@ def _nearest_point(study, point):
     d = np.hypot(*(study.field_mm - p).T)
     i = int(np.argmin(d))
     if d[i] > 1e-9:
-        raise ParameterError("point", f"{tuple(point)} is not a field point of the study")
+        raise ParameterError("point", f"{tuple(p.tolist())} is not a field point of the study")
     return i
 
 
@@ -343,8 +343,9 @@ def sobol(
     space = InputSpace(study)
     if space.dimension == 0:
         raise StudyError("the study has no tolerances to vary", str(study.path), "[tolerances]")
-    if point is not None:
-        _nearest_point(study, point)  # before any model run
+    if point is not None:  # before any model run; a numpy point becomes a tuple
+        _nearest_point(study, point)
+        point = tuple(float(v) for v in np.asarray(point, dtype=float))
     group_names = space.groups if groups == "source" else joint_groups(study, space)
     check_sobol(study, samples, groups, second_order, point, max_memory)
     points = points_per_block(study, max_memory, concurrent_blocks(backend))
@@ -398,7 +399,7 @@ class SobolResult:
             timing,
         )
         self.outputs = list(indices)
-        expected = POINT_OUTPUTS if point else OUTPUTS
+        expected = POINT_OUTPUTS if point is not None else OUTPUTS
         #: Outputs that do not vary over the bands, so have no indices (not ranked).
         self.constant = [k for k in expected if k not in indices]
 
@@ -431,6 +432,17 @@ class SobolResult:
         return pd.concat(frames, ignore_index=True)
 
     def second_order_to_pandas(self) -> pd.DataFrame:
+        """One row per output and pair of sources (or joints) ``a``, ``b``: ``S2``, ``S2_conf``.
+
+        Raises
+        ------
+        ParameterError
+            (``second_order``) The run computed no second-order indices.
+        """
+        if not self.second_order:
+            raise ParameterError(
+                "second_order", "this run has no second-order indices: run sobol(second_order=True)"
+            )
         rows = []
         for out, r in self.indices.items():
             names = r["names"]
@@ -448,6 +460,7 @@ class SobolResult:
         return pd.DataFrame(rows)
 
     def to_dict(self) -> dict:
+        """The run as ``sobol --json`` prints it: outputs, settings and every index."""
         df = self.to_pandas()
         out = {
             "output": self.outputs,
@@ -480,4 +493,4 @@ class SobolResult:
         """
         from tolalloc.report.plots import plot_sobol
 
-        return plot_sobol(self, top)
+        return plot_sobol(self, arguments.positive_int("top", top))

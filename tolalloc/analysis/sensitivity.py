@@ -15,6 +15,7 @@ import pandas as pd
 from numpy.typing import ArrayLike
 
 from tolalloc import arguments
+from tolalloc.analysis.points import check_points
 from tolalloc.analysis.streaming import block_points, point_slices
 
 if TYPE_CHECKING:
@@ -65,15 +66,21 @@ def jacobian_px(study: Study, points: ArrayLike | None = None) -> np.ndarray:
     study : Study
         The loaded study (:func:`tolalloc.load_study`).
     points : array_like, shape (m, 2), optional
-        Object points in mm; default the study's field.
+        Object points in mm, below the camera and scanned within the rail's travel;
+        default the study's field.
 
     Returns
     -------
     J : ndarray, shape (2, m, S)
         ``J[0]`` x pixels, ``J[1]`` y pixels, per um / arcsec (the study's units).
+
+    Raises
+    ------
+    ParameterError
+        Points of another shape, not finite, or not seen by the machine.
     """
     arguments.study(study)
-    points = study.field_mm if points is None else arguments.points("points", points)
+    points = study.field_mm if points is None else check_points(study, points)
     J = study.model.jacobian(points)
     pitch = np.array([study.camera.scan_pitch_mm, study.camera.pixel_pitch_mm])
     return J * study.scale / pitch[:, None, None]

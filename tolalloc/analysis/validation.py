@@ -17,6 +17,7 @@ import pandas as pd
 from scipy import stats
 
 from tolalloc import arguments
+from tolalloc.analysis.points import check_points
 from tolalloc.errors import ParameterError, StudyError
 from tolalloc.study.csvio import read_csv_text, to_numbers
 from tolalloc.study.units import source_kind
@@ -99,7 +100,7 @@ def validate(
     """
     arguments.study(study)
     threshold_pct = arguments.positive_number("threshold_pct", threshold_pct, " (percent)")
-    _check_measurements(study, measurements)
+    _check_measurements(study, measurements, path)
     rows = []
     pitch = {"x": study.camera.scan_pitch_mm, "y": study.camera.pixel_pitch_mm}
     for (source, x, y), group in measurements.groupby(["source", "x_mm", "y_mm"], sort=False):
@@ -140,16 +141,20 @@ def _data_error(message, path, column):
     return StudyError(message, path, column)
 
 
-def _check_measurements(study, df):
+def _check_measurements(study, df, path=None):
     if not isinstance(df, pd.DataFrame):
         raise ParameterError("measurements", f"expected a DataFrame, got {type(df).__name__}")
     missing = [c for c in ("source", "value", "x_mm", "y_mm") if c not in df.columns]
     if missing or not ({"x_px", "y_px"} & set(df.columns)):
         need = missing[0] if missing else "x_px or y_px"
         raise ParameterError("measurements", f"missing column {need}")
+    if df.empty:
+        raise ParameterError("measurements", "no data rows")
     unknown = sorted(set(df.source) - set(study.sources))
     if unknown:
         raise ParameterError("measurements", f"unknown source {unknown[0]!r}")
+    keys = df[["x_mm", "y_mm"]].drop_duplicates()
+    check_points(study, keys.to_numpy(), path, "measurements")  # where the machine sees them
 
 
 def _row(source, direction, x, y, n, fit, to_model, predicted, study, threshold_pct):

@@ -7,7 +7,9 @@ from typing import TYPE_CHECKING
 import numpy as np
 from matplotlib.figure import Figure
 
+from tolalloc import arguments
 from tolalloc.analysis.streaming import bin_edges
+from tolalloc.errors import ParameterError
 
 if TYPE_CHECKING:
     import pandas as pd
@@ -129,6 +131,26 @@ def plot_shares(table) -> Figure:
     return fig
 
 
+def _check_sweep(df, budget_px, chosen):
+    """:func:`plot_sweep`'s arguments, each a ParameterError naming it."""
+    import pandas as pd
+
+    need = ("budget_px", "cost", "status")
+    if not isinstance(df, pd.DataFrame) or any(c not in df.columns for c in need):
+        raise ParameterError(
+            "df", f"expected the DataFrame tolalloc.sweep returns (columns {', '.join(need)})"
+        )
+    if budget_px is not None:
+        arguments.positive_number("budget_px", budget_px, " of px")
+    if chosen is not None:
+        try:
+            pair = [float(v) for v in chosen]
+        except (TypeError, ValueError):
+            pair = []
+        if len(pair) != 2 or not all(np.isfinite(v) and v > 0 for v in pair):
+            raise ParameterError("chosen", f"expected (budget_px, cost), both > 0, got {chosen!r}")
+
+
 def plot_sweep(
     df: pd.DataFrame,
     budget_px: float | None = None,
@@ -150,7 +172,13 @@ def plot_sweep(
     -------
     matplotlib.figure.Figure
         One axes, cost on a log scale.
+
+    Raises
+    ------
+    ParameterError
+        ``df`` without those columns, or a budget or point that is not finite and > 0.
     """
+    _check_sweep(df, budget_px, chosen)
     fig = Figure(figsize=(6, 3.8), layout="constrained")
     ax = fig.subplots()
     ok = df[df.status == "optimal"]

@@ -226,6 +226,7 @@ class Review:
         list of str
             Source names, largest ST first.
         """
+        n = arguments.positive_int("n", n)
         df = self.sobol.to_pandas()
         return list(df[df.output == "combined"].name[:n])
 
@@ -332,6 +333,7 @@ class Review:
         return {d: float(df[df.output == d].S1.clip(lower=0).sum()) for d in "xy"}
 
     def to_dict(self) -> dict:
+        """The review as ``review --json`` prints it (JSON types only)."""
         sim = self.simulation.to_dict()
         out = {
             "study": str(self.study.path),
@@ -377,6 +379,7 @@ class Review:
         return out
 
     def to_html(self) -> str:
+        """The self-contained HTML report (what ``review`` writes), as text."""
         from tolalloc.report.html import render
 
         return render(self)
@@ -434,7 +437,7 @@ def run_review(
         else check_power_of_two(sobol_samples, "sobol_samples")
     )
     seed = arguments.seed("seed", seed)
-    step = arguments.callback("step", step) or (lambda name: None)
+    step = arguments.callback("step", step, 1) or (lambda name: None)
     # Sizes the Sobol ranking or the allocation would refuse, before the other analyses run.
     try:
         check_sobol(study, sobol_samples)

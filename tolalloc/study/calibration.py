@@ -135,9 +135,21 @@ class Calibration:
     def with_model(self, model: str, degree: int = 0) -> Calibration:
         """A copy fitting another model (``--calibration``); checks the degree (a
         polynomial's, 2 to :data:`MAX_DEGREE`, as a study file's) and the target's rank."""
-        if model == "polynomial" and not (isinstance(degree, int) and 2 <= degree <= MAX_DEGREE):
+        if not (isinstance(model, str) and model in MODELS):
+            hint = ""
+            if isinstance(model, str) and model.partition(":")[0] == "polynomial":
+                hint = " (a polynomial's degree is its own argument: 'polynomial', degree=2)"
+            raise ParameterError(
+                "model", f"expected one of {', '.join(map(repr, MODELS))}, got {model!r}{hint}"
+            )
+        whole = isinstance(degree, int) and not isinstance(degree, bool)
+        if model == "polynomial" and not (whole and 2 <= degree <= MAX_DEGREE):
             raise ParameterError(
                 "degree", f"expected a whole degree 2 to {MAX_DEGREE}, got {degree!r}"
+            )
+        if model != "polynomial" and not (whole and degree == 0):
+            raise ParameterError(
+                "degree", f"only model 'polynomial' takes a degree, not {model!r} (got {degree!r})"
             )
         out = Calibration(
             model, degree, self.target_mm, self.target_given, self.target_noise_px,

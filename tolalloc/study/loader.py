@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tolalloc.errors import StudyError
+from tolalloc import arguments
+from tolalloc.errors import ParameterError, StudyError
 from tolalloc.model.camera import LineScanCamera
 from tolalloc.model.chain import Chain, Joint
 from tolalloc.model.error_model import ErrorModel
@@ -34,6 +35,7 @@ from tolalloc.study.tolerances import (
     parse_cost_defaults,
     parse_notes,
     parse_tolerances,
+    unknown_source,
 )
 from tolalloc.study.types import NOTE_KEYS, StudyWarning
 from tolalloc.study.units import source_kind
@@ -243,7 +245,31 @@ class Study:
         -------
         str
         """
-        return self.units[source_kind(name)]
+        return self.units[source_kind(self._source("name", name))]
+
+    def _source(self, parameter: str, name) -> str:
+        """``name`` if it is a source of the chain, else a ParameterError naming ``parameter``."""
+        if not isinstance(name, str):
+            raise ParameterError(parameter, f"expected a source name, got {name!r}")
+        if name not in self.sources:
+            raise ParameterError(parameter, unknown_source(name, self.sources))
+        return name
+
+    def _half_widths(self, half_widths) -> dict:
+        """``half_widths`` checked: a dict of banded sources to finite half-widths > 0."""
+        if not isinstance(half_widths, dict):
+            raise ParameterError(
+                "half_widths",
+                f"expected a dict of source name to half-width, got {type(half_widths).__name__}",
+            )
+        for name, t in half_widths.items():
+            tol = self.tolerances.get(self._source("half_widths", name))
+            if tol is None or not tol.random:
+                what = "has no band" if tol is None else "is a fixed value, not a band"
+                raise ParameterError("half_widths", f"{name} {what} in this study")
+            unit = f" of {self.drawing_units(name)} for {name}"
+            arguments.positive_number("half_widths", t, unit)
+        return half_widths
 
     def cost_of(self, name: str) -> CostModel:
         """The cost model of a source: its own, or its kind's default.
@@ -257,7 +283,7 @@ class Study:
         -------
         CostModel
         """
-        tol = self.tolerances.get(name)
+        tol = self.tolerances.get(self._source("name", name))
         if tol is not None and tol.cost is not None:
             return tol.cost
         return self.costs[source_kind(name)]
@@ -276,12 +302,15 @@ class Study:
         -------
         float
             Sum of each band's cost model at its half-width (the cost models' unit).
+
+        Raises
+        ------
+        ParameterError
+            A name that is not a banded source, or a half-width that is not a finite
+            number > 0.
         """
-        half_widths = half_widths or {}
+        half_widths = {} if half_widths is None else self._half_widths(half_widths)
         bands = {n: t.half_width for n, t in self.tolerances.items() if t.random}
-        unknown = set(half_widths) - set(bands)
-        if unknown:
-            raise KeyError(f"not random sources of the study: {sorted(unknown)}")
         return float(sum(self.cost_of(n).value(t) for n, t in (bands | half_widths).items()))
 
     @property
@@ -295,15 +324,21 @@ class Study:
         Parameters
         ----------
         half_widths : dict of str to float
-            Source name to half-width, drawing units; a source's centre, shift,
+            Source name to half-width, drawing units (> 0); a source's centre, shift,
             distribution and bounds are kept.
 
         Returns
         -------
         Study
+
+        Raises
+        ------
+        ParameterError
+            A name that is not a banded source, or a half-width that is not a finite
+            number > 0.
         """
         tolerances = dict(self.tolerances)
-        for name, t in half_widths.items():
+        for name, t in self._half_widths(half_widths).items():
             tol = tolerances[name]
             centre = 0.5 * (tol.lower + tol.upper)
             tolerances[name] = replace(tol, lower=centre - t, upper=centre + t)
@@ -317,10 +352,13 @@ class Study:
         model : str
             One of :data:`tolalloc.study.calibration.MODELS`.
         degree : int
-            Polynomial total degree (``model = "polynomial"`` only).
+            Polynomial total degree, 2 to :data:`~tolalloc.study.calibration.MAX_DEGREE`
+            (``model = "polynomial"`` only; 0 for every other model).
 
         Raises
         ------
+        ParameterError
+            An unknown model, or a degree out of range or given to another model.
         StudyError
             The study's target cannot determine the model, or lies beyond the pinhole's
             side or the rail travel (key ``[calibration] target``).
@@ -344,9 +382,13 @@ def load_study(path: str | os.PathLike) -> Study:
 
     Raises
     ------
+    ParameterError
+        ``path`` is not a path (bytes are not taken: give a str).
     StudyError
         Naming the file, the key and what was expected.
     """
+    if not isinstance(path, str | os.PathLike):
+        raise ParameterError("path", f"expected a study file's path, got {path!r}")
     path = Path(path)
     try:
         raw = path.read_bytes()

@@ -79,6 +79,8 @@ def revision_target(parent, out) -> tuple[Path, str]:
         ``out`` names an existing file (a revision is never overwritten), or an
         existing folder without the trailing ``/`` (a slip is not taken as a folder).
     """
+    if not isinstance(out, str | os.PathLike):
+        raise ParameterError("out", f"expected a file or folder path, got {out!r}")
     folder_given = os.fspath(out).endswith(("/", os.sep))
     out = Path(out)
     if not folder_given:
@@ -221,7 +223,14 @@ def write_revision(result, out) -> Path:
     -------
     Path
         The file written.
+
+    Raises
+    ------
+    ParameterError
+        ``result`` is not an allocation, or ``out`` is refused (:func:`revision_target`).
     """
+    if getattr(result, "parent", None) is None or not hasattr(result, "tolerances"):
+        raise ParameterError("result", f"expected an AllocationResult, got {type(result).__name__}")
     path, rev = revision_target(result.parent, out)
     return write_atomic(path, revision_text(result, path, rev), overwrite=False)
 
@@ -313,9 +322,10 @@ def _row(a, b, name):
     tb = b.tolerances.get(name) if in_b else None
     if ta is None and tb is None and in_a and in_b:
         return None  # exactly zero in both
-    unit = b.drawing_units(name) if in_b else a.drawing_units(name)
+    kind = source_kind(name)  # a source of one machine only has the other's unit of its kind
+    unit = b.units[kind] if in_b else a.units[kind]
     # a's numbers in b's unit, when the two drawings use different units
-    k = u.factor(a.drawing_units(name), source_kind(name)) / u.factor(unit, source_kind(name))
+    k = u.factor(a.units[kind], kind) / u.factor(unit, kind)
     old, new = _band(ta), _band(tb)
     old_cost = 0.0 if old is None else float(a.cost_of(name).value(old))
     new_cost = 0.0 if new is None else float(b.cost_of(name).value(new))
