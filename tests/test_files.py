@@ -3,6 +3,7 @@
 import os
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -121,6 +122,41 @@ def test_output_path_in_unwritable_or_existing(tmp_path):
         files.check_output_path(tmp_path / "f.toml" / "inside.html", True)
 
 
+def test_only_an_earlier_report_is_replaced(tmp_path):
+    old = tmp_path / "old.html"
+    old.write_text("<!DOCTYPE html>\n<html><head><title>Design review: x</title>")  # before the tag
+    new = tmp_path / "new.html"
+    new.write_text('<!DOCTYPE html>\n<meta name="generator" content="tolalloc">')
+    for report in (old, new):
+        assert files.check_output_path(report, True, "output", files.REPORT_MARKS) == report
+    for other in ("study.toml", "table.csv", "notes.html"):
+        (tmp_path / other).write_text("[study]\nname = 'x'\n")
+        with pytest.raises(ParameterError, match="not an earlier report") as err:
+            files.check_output_path(tmp_path / other, True, "output", files.REPORT_MARKS)
+        assert err.value.parameter == "output"
+        assert files.check_output_path(tmp_path / other, True) == tmp_path / other  # no marks
+    with pytest.raises(TolallocError, match="not an earlier report"):  # appeared during a run
+        files.write_output(tmp_path / "study.toml", "<html>", True, marks=files.REPORT_MARKS)
+    assert (tmp_path / "study.toml").read_text() == "[study]\nname = 'x'\n"
+    files.write_output(old, "<html>new</html>", True, marks=files.REPORT_MARKS)
+    assert old.read_text() == "<html>new</html>"
+
+
+def test_a_folder_that_refuses_files_is_found_before_the_run():
+    if not Path("/proc/self").exists():
+        pytest.skip("needs Linux's /proc, where no file can be created, even by root")
+    with pytest.raises(ParameterError, match="cannot write in the folder '/proc'"):
+        files.check_output_path(Path("/proc/x.html"), True, "output")
+
+
+def test_review_refuses_to_replace_its_own_study(cli, paper_text, write_study):
+    path = write_study(paper_text)
+    result = cli("review", path, "-o", path, "--samples", "16", "--sobol-samples", "2")
+    assert result.exit_code == 2
+    assert "--output" in result.output and "not an earlier report" in result.output
+    assert path.read_text() == paper_text
+
+
 def test_review_says_when_it_replaced_another_runs_report(
     cli, paper_text, write_study, monkeypatch
 ):
@@ -135,7 +171,7 @@ def test_review_says_when_it_replaced_another_runs_report(
     def and_meanwhile(target):
         # Another run writes the same report right after this one has started.
         seen = real(target)
-        out.write_text("<html>the other run</html>")
+        out.write_text('<html><meta name="generator" content="tolalloc">the other run</html>')
         return seen
 
     monkeypatch.setattr(f, "snapshot", and_meanwhile)
@@ -144,4 +180,4 @@ def test_review_says_when_it_replaced_another_runs_report(
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout)
     assert summary["replaced_other_run"] is True
-    assert "<html>the other run</html>" not in out.read_text()
+    assert "the other run" not in out.read_text()

@@ -836,7 +836,12 @@ def review(
     study: StudyArg,
     output: Annotated[
         Path | None,
-        typer.Option("-o", "--output", help="Report file (default reports/<study name>.html)."),
+        typer.Option(
+            "-o",
+            "--output",
+            help="Report file (default reports/<study name>.html); an existing file is "
+            "replaced only if it is an earlier report.",
+        ),
     ] = None,
     samples: Annotated[int | None, typer.Option("--samples", help="Monte Carlo machines.")] = None,
     sobol_samples: Annotated[int | None, typer.Option("--sobol-samples", help="SALib's N.")] = None,
@@ -847,20 +852,20 @@ def review(
     """The design review: every analysis of the study in one self-contained HTML report."""
     import time
 
-    from tolalloc.files import check_output_path, snapshot, write_output
+    from tolalloc.files import REPORT_MARKS, check_output_path, snapshot, write_output
     from tolalloc.progress import Steps
     from tolalloc.report.review import run_review
 
     t0 = time.perf_counter()
     s = load(study, calibration)
     path = output if output is not None else Path("reports") / f"{s.name}.html"
-    check_output_path(path, overwrite=True, parameter="output")  # before the long run
+    check_output_path(path, True, "output", REPORT_MARKS)  # before the long run
     before = snapshot(path)  # to tell, at the end, whether another run replaced it meanwhile
     with Steps("reviewing") as step:
         result = run_review(s, samples, sobol_samples, seed, step)
         step("report")
         html = result.to_html()
-    written = write_output(path, html, overwrite=True, previous=before)
+    written = write_output(path, html, overwrite=True, previous=before, marks=REPORT_MARKS)
     summary = result.to_dict() | {
         "report": str(path),
         "replaced_other_run": written.replaced_other_run,

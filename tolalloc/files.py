@@ -66,7 +66,41 @@ def _name_max(folder: Path) -> int:
         return 255
 
 
-def check_output_path(path: str | os.PathLike, overwrite: bool, parameter: str = "path") -> Path:
+#: The bytes that mark a file as a tolalloc report, which ``review`` may replace: the
+#: generator tag, and the title of reports written before the tag.
+REPORT_MARKS = (b'<meta name="generator" content="tolalloc">', b"<title>Design review: ")
+#: How much of an existing file is read to find a mark.
+_HEAD_BYTES = 4096
+
+
+def replaceable(path: Path, marks: tuple[bytes, ...]) -> bool:
+    """Whether an existing ``path`` may be replaced: any file if ``marks`` is empty, else
+    only one whose first bytes hold one of them (an earlier output of the same kind)."""
+    if not marks:
+        return True
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(_HEAD_BYTES)
+    except OSError:
+        return False
+    return any(mark in head for mark in marks)
+
+
+def _probe(folder: Path) -> bool:
+    """Whether a file can be created in ``folder``: tried, as permissions alone do not say
+    (root passes ``os.access`` on a read-only file system)."""
+    try:
+        fd, tmp = tempfile.mkstemp(prefix=".tolalloc-probe.", suffix=".tmp", dir=folder)
+    except OSError:
+        return False
+    os.close(fd)
+    os.unlink(tmp)
+    return True
+
+
+def check_output_path(
+    path: str | os.PathLike, overwrite: bool, parameter: str = "path", marks: tuple = ()
+) -> Path:
     """Check that ``path`` can be written, before any computation.
 
     Parameters
@@ -77,6 +111,9 @@ def check_output_path(path: str | os.PathLike, overwrite: bool, parameter: str =
         Whether an existing file may be replaced.
     parameter : str
         The parameter's name, for the error.
+    marks : tuple of bytes
+        With ``overwrite``, replace only an existing file that holds one of these in its
+        first bytes (:data:`REPORT_MARKS`: an earlier report, never a study or a table).
 
     Returns
     -------
@@ -108,10 +145,16 @@ def check_output_path(path: str | os.PathLike, overwrite: bool, parameter: str =
         raise ParameterError(
             parameter, f"{str(path)!r} exists already; it is never overwritten (choose another)"
         )
+    if overwrite and path.exists() and not replaceable(path, marks):
+        raise ParameterError(
+            parameter,
+            f"{str(path)!r} exists and is not an earlier report; it is not overwritten "
+            "(choose another name)",
+        )
     folder = path.parent
     while not folder.exists() and folder != folder.parent:
         folder = folder.parent
-    if not folder.is_dir() or not os.access(folder, os.W_OK | os.X_OK):
+    if not folder.is_dir() or not _probe(folder):
         raise ParameterError(parameter, f"cannot write in the folder {str(folder)!r}")
     return path
 
@@ -149,6 +192,7 @@ def write_output(
     data: str | bytes,
     overwrite: bool,
     previous: Snapshot | None = None,
+    marks: tuple = (),
 ) -> Written:
     """Write ``data`` to ``path`` in one step, under the target's lock.
 
@@ -163,6 +207,8 @@ def write_output(
     previous : Snapshot, optional
         The target as the caller saw it when it started; if it has changed
         since, the result's ``replaced_other_run`` is True.
+    marks : tuple of bytes
+        Replace only a file that holds one of these (see :func:`check_output_path`).
 
     Returns
     -------
@@ -184,6 +230,10 @@ def write_output(
         with _locked(path):
             _remove_stale(path)
             replaced = previous is not None and snapshot(path) != previous
+            if overwrite and path.exists() and not replaceable(path, marks):
+                raise TolallocError(  # appeared during the run: still not ours to replace
+                    "exists and is not an earlier report; it is not overwritten", str(path)
+                )
             _write_locked(path, data, overwrite)
     except OSError as exc:
         raise TolallocError(f"cannot write ({exc.strerror})", str(path)) from None
