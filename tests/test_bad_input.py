@@ -69,6 +69,19 @@ CASES = {
         lambda t: edit(t, 'name = "line_scan_paper"', 'name = ".."'),
         "[study] name: expected letters",
     ),
+    # a revision names the next revision's file: '/' wrote outside --out, a space did not load
+    "revision_with_a_slash": (
+        lambda t: edit(t, 'revision = "A"', 'revision = "B/../../Z"'),
+        "[study] revision: expected letters",
+    ),
+    "revision_with_a_space": (
+        lambda t: edit(t, 'revision = "A"', 'revision = "rev C"'),
+        "[study] revision: expected letters",
+    ),
+    "revision_led_by_a_dot": (
+        lambda t: edit(t, 'revision = "A"', 'revision = ".B"'),
+        "[study] revision: expected letters",
+    ),
     "bad_distribution": (
         lambda t: edit(t, 'distribution = "normal"', 'distribution = "cauchy"'),
         "distribution",

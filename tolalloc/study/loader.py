@@ -57,6 +57,8 @@ _TOP = (
 )
 #: A study's name names its report and revision files: not hidden, so not led by a dot.
 _NAME = re.compile(r"^[A-Za-z0-9_-][A-Za-z0-9_.-]*$")
+#: A revision names the next revision's file (``<name>_rev<R>.toml``) and its ``[study] name``.
+_REVISION = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
 
 
 @dataclass(frozen=True)
@@ -433,10 +435,17 @@ def _parse_meta(r: Reader, doc):
             f"expected letters, digits, '_', '.' or '-' only, not starting with '.' (it names "
             f"the report and revision files), got {name!r}",
         )
+    revision = r.string(t, "revision", "[study]", "A")
+    if not _REVISION.match(revision):
+        r.fail(
+            "[study] revision",
+            "expected letters, digits, '_', '.' or '-' only, starting with a letter or digit "
+            f"(it is part of the revision's file name, <name>_rev<R>.toml), got {revision!r}",
+        )
     return {
         "name": name,
         "title": r.string(t, "title", "[study]", name),
-        "revision": r.string(t, "revision", "[study]", "A"),
+        "revision": revision,
         "parent": r.string(t, "parent", "[study]", None) if "parent" in t else None,
     }
 
