@@ -323,3 +323,20 @@ def test_an_unverified_allocation_is_not_summarised_as_meeting_the_budget(review
     assert f"interval {lo} to {hi}" in summary
     assert page.count(">undecided") == (len(runs) + 1) // 2  # the verification runs' table
     assert page.count(">below target") == len(runs) // 2
+    # the allocation's own paragraph and the cost figure's legend said "verified" too
+    section = page.split("Status <b>")[1].split("</p>")[0]
+    assert section.startswith("unverified</b>: the final run's yield")
+    assert "verified yield" not in section and "stops as soon as" not in section
+    assert "proposed (unverified, rounded)" in page and "proposed (verified" not in page
+    assert "proposed (verified, rounded)" in html
+
+
+def test_the_verdict_card_reads_as_a_sentence(review_html):
+    from unittest import mock
+
+    review, html, _ = review_html
+    card = html.split('id="verdict">')[1].split("<")[0]
+    assert card == {"meets": "MEETS the budget", "misses": "MISSES the budget"}[review.verdict]
+    with mock.patch.object(type(review), "verdict", property(lambda self: "marginal")):
+        page = review.to_html()  # the target inside the yield's interval
+    assert page.split('id="verdict">')[1].split("<")[0] == "MARGINAL"

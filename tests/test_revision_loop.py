@@ -242,6 +242,8 @@ def test_an_edited_or_missing_parent_is_said(loop, cli, tmp_path):
     shutil.move(a, tmp_path / "elsewhere.toml")
     d, said, page = review(cli, b)
     assert d["revision"]["parent_state"] == "missing" and "cannot be read" in said
+    html = Path(d["report"]).read_text()  # it once opened with "The parent has changed."
+    assert "<b>The parent cannot be read.</b>" in html and "parent has changed" not in html
     assert "diff-error" in page.ids and "revision-table" not in page.tables
 
 

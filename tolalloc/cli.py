@@ -882,12 +882,20 @@ def review(
         return
     lo, hi = result.simulation.yield_ci
     out.print(
-        f"[bold]{s.name}[/]: {result.verdict.upper()} the budget; yield "
+        f"[bold]{s.name}[/]: {_VERDICTS[result.verdict]}; yield "
         f"{100 * result.simulation.yield_:.2f} % ({100 * lo:.2f} to {100 * hi:.2f} %); "
         f"top sources {', '.join(result.top_sources())}",
         highlight=False,
     )
     out.print(f"wrote {path} ({summary['wall_s']:.1f} s)", highlight=False)
+
+
+#: The review's verdict as its status line says it.
+_VERDICTS = {
+    "meets": "MEETS the budget",
+    "misses": "MISSES the budget",
+    "marginal": "MARGINAL: the yield's interval straddles the target",
+}
 
 
 def _one_line_warning(message, category, filename, lineno, file=None, line=None):

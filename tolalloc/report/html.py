@@ -96,7 +96,7 @@ def context(review: Review, date: dt.date | None = None) -> dict:
         table = alloc.to_pandas()
         figures["bands"] = svg(plots.plot_bands(table))
         b = max(study.budget.x_px, study.budget.y_px)
-        figures["sweep"] = svg(plots.plot_sweep(review.sweep, b, (b, alloc.cost)))
+        figures["sweep"] = svg(plots.plot_sweep(review.sweep, b, (b, alloc.cost), alloc.status))
     if review.raw_simulation is not None:
         figures["raw_simulation"] = svg(review.raw_simulation.plot())
     if review.band_yield is not None:

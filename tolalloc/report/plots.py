@@ -155,6 +155,7 @@ def plot_sweep(
     df: pd.DataFrame,
     budget_px: float | None = None,
     chosen: tuple[float, float] | None = None,
+    status: str = "verified",
 ) -> Figure:
     """Cost against budget from the surrogate (a Pareto curve).
 
@@ -167,6 +168,8 @@ def plot_sweep(
         The study's budget (px), drawn as a vertical line.
     chosen : (float, float), optional
         ``(budget_px, cost)`` of the proposed allocation, drawn as a star.
+    status : {"verified", "unverified"}
+        The proposed allocation's status, for its label.
 
     Returns
     -------
@@ -179,6 +182,7 @@ def plot_sweep(
         ``df`` without those columns, or a budget or point that is not finite and > 0.
     """
     _check_sweep(df, budget_px, chosen)
+    arguments.choice("status", status, ("verified", "unverified"))
     fig = Figure(figsize=(6, 3.8), layout="constrained")
     ax = fig.subplots()
     ok = df[df.status == "optimal"]
@@ -186,7 +190,7 @@ def plot_sweep(
     if budget_px is not None:
         ax.axvline(budget_px, color="crimson", lw=1.5, label=f"budget {budget_px:g} px")
     if chosen is not None:
-        ax.plot([chosen[0]], [chosen[1]], "k*", ms=12, label="proposed (verified, rounded)")
+        ax.plot([chosen[0]], [chosen[1]], "k*", ms=12, label=f"proposed ({status}, rounded)")
     ax.set_xlabel("pixel budget, x and y [px]")
     ax.set_ylabel("cost [study cost units]")
     ax.set_yscale("log")
