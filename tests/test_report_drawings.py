@@ -148,12 +148,51 @@ def test_the_change_list_goes_drawing_by_drawing(described):
         names = [re.match(r"(\w+)", r).group(1) for r in rows]
         assert names == expected[drawing]
         for name, row in zip(names, rows, strict=True):
-            text = re.sub(r"<[^>]+>", "", row).replace("&plusmn;", "+-").replace("&rarr;", "->")
+            text = re.sub(r"<[^>]+>", "", row).replace("±", "+-").replace("&rarr;", "->")
             kind = "tighter" if proposed[name] < drawn[name] else "looser"
             unit = "arcsec" if name.startswith("eps") else "um"
             band = f"+-{drawn[name]:g} -> +-{proposed[name]:g} {unit}"
             assert band in text and kind in text, text
     assert "eps56x, mounting face flatness" in block or "eps56x" not in changed
+
+
+def test_an_asymmetric_band_is_changed_as_the_revision_draws_it(tmp_path):
+    """A band off centre is listed by its limits, the ones the next revision writes (it
+    was listed as +-t, centred, and the drawing's nominal would have moved); a mean shift
+    is shown in the tolerances table."""
+    from tolalloc.study.revisions import revision_text
+
+    text = described_text()
+    edits = [
+        ("delta15x = 20", "delta15x = [-10, 30]"),
+        ("delta56y = 20", "delta56y = [-30, 10]"),
+        ("delta15z = 20", "delta15z = { band = 20, shift_fraction = 0.25 }"),
+    ]
+    for old, new in edits:
+        assert f"\n{old}\n" in text, old
+        text = text.replace(f"\n{old}\n", f"\n{new}\n")
+    path = tmp_path / "line_scan_paper.toml"
+    path.write_text(text)
+    review = run_review(tolalloc.load_study(path), samples=2048, sobol_samples=64, seed=2)
+    html = review.to_html()
+    written = tomllib.loads(revision_text(review.allocation, tmp_path / "b.toml", "B"))
+    block = re.search(r'id="change-list">(.*?)</div>', html, re.S)[1]
+    found = re.findall(r"<li>(\w+)(?:, [^:<]+)?: ([^<]*?) &rarr; ([^<]*?) (?:um|arcsec), ", block)
+    listed = {name: (old, new) for name, old, new in found}
+    shifted = [n for n in ("delta15x", "delta56y") if n in listed]
+    assert shifted, block  # at least one of them changes
+    for name in shifted:
+        old_lo, old_hi = {"delta15x": (-10, 30), "delta56y": (-30, 10)}[name]
+        band = written["tolerances"][name]
+        lo, hi = band["band"] if isinstance(band, dict) else band
+        assert listed[name] == (f"{old_lo:g} to {old_hi:g}", f"{lo:.6g} to {hi:.6g}")
+        assert lo + hi == pytest.approx(old_lo + old_hi)  # the centre kept
+    for name, (old, new) in listed.items():
+        if name not in shifted:
+            assert old.startswith("±") and new.startswith("±"), (name, old, new)
+    tol = {r[0]: r for r in _rows(html, "tolerance-table")}
+    assert tol["delta15z"][1] == "+-20, mean shift +5"
+    assert tol["delta15x"][1] == "-10 to 30"
 
 
 def test_the_costs_side_by_side_and_the_capped_sources(described):

@@ -197,7 +197,8 @@ def test_an_interrupted_run_leaves_the_old_report(cli, paper_text, tmp_path, mon
     study = tmp_path / "s.toml"
     study.write_text(study_text(paper_text))
     report = tmp_path / "old.html"
-    report.write_text("the previous report")
+    previous = '<!DOCTYPE html>\n<meta name="generator" content="tolalloc">the previous report'
+    report.write_text(previous)
     import tolalloc.files as files
 
     def interrupt(fd):
@@ -207,7 +208,7 @@ def test_an_interrupted_run_leaves_the_old_report(cli, paper_text, tmp_path, mon
     with pytest.raises(KeyboardInterrupt):
         files.write_atomic(report, "<html>new</html>" * 1000, overwrite=True)
     monkeypatch.undo()
-    assert report.read_text() == "the previous report"
+    assert report.read_text() == previous
     assert not list(tmp_path.glob(".*.tmp"))
     # An uninterrupted run replaces it.
     assert (

@@ -176,7 +176,27 @@ def allocation_rows(review: Review) -> list[dict]:
         return []
     capped = set(capped_sources(review.allocation))
     rows = review.allocation.to_pandas().to_dict(orient="records")
-    return [r | part_of(review.study, r["name"]) | {"capped": r["name"] in capped} for r in rows]
+    return [
+        r | part_of(review.study, r["name"]) | {"capped": r["name"] in capped}
+        | _limits(review.study.tolerances[r["name"]], r["proposed_band"])
+        for r in rows
+    ]  # fmt: skip
+
+
+def _limits(tol, proposed: float) -> dict:
+    """A band's current and proposed limits as the drawing states them: ``+-t`` about
+    zero, else both limits (the allocation keeps the band's centre, as the revision does)."""
+    centre = 0.5 * (tol.lower + tol.upper)
+    if centre == 0.0:
+        return {"current_limits": f"±{tol.half_width:.6g}", "proposed_limits": f"±{proposed:.6g}"}
+
+    def both(lo, hi):
+        return f"{lo:.6g} to {hi:.6g}"
+
+    return {
+        "current_limits": both(tol.lower, tol.upper),
+        "proposed_limits": both(centre - proposed, centre + proposed),
+    }
 
 
 def change_list(review: Review) -> list[dict]:
@@ -263,6 +283,8 @@ def tolerance_rows(study: Study) -> list[dict]:
                 else f"{tol.lower:g} to {tol.upper:g}"
             )
         )
+        if tol.random and tol.shift:  # the mean shift the analyses draw about
+            band += f", mean shift {tol.shift:+g}"
         cost = study.cost_of(name)
         rows.append(
             {
