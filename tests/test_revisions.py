@@ -169,6 +169,33 @@ def test_diff_sees_centre_distribution_lock_bounds_and_cost(with_tolerances):
     assert (df.loc[["delta12x", "eps15y", "delta56x", "eps56y"], "cost_change"] == 0).all()
 
 
+def test_diff_sees_a_rail_profiles_own_parameters(with_tolerances, tmp_path):
+    """A period, a series' degree and a table's values change the machine: they once
+    compared 'same'."""
+    from tolalloc.study.revisions import diff
+
+    rows = "position_mm,value\n-150,0\n0,{mid}\n150,1\n"
+    (tmp_path / "t1.csv").write_text(rows.format(mid=2.0))
+    (tmp_path / "t2.csv").write_text(rows.format(mid=2.5))
+    (tmp_path / "t3.csv").write_text(rows.format(mid=2.0))  # another file, the same table
+    entries = (
+        'delta23sx = {{ band = 5, profile = "periodic", period_mm = {p} }}\n'
+        'delta23sy = {{ band = 3, profile = "polynomial", degree = {d} }}\n'
+        'eps23sy = {{ profile = "table", table = "{t}", band = 1 }}\n'
+        'eps23sz = {{ profile = "table", table = "{u}" }}\n'
+    )
+    a = with_tolerances(entries.format(p=10, d=3, t="t1.csv", u="t1.csv"), "a.toml")
+    b = with_tolerances(entries.format(p=12.5, d=5, t="t2.csv", u="t3.csv"), "b.toml")
+    assert a.path.parent == tmp_path
+    df = diff(a, b).set_index("name")
+    assert df.loc["delta23sx", "details"] == "period_mm 10 -> 12.5"
+    assert df.loc["delta23sy", "details"] == "degree 3 -> 5"
+    assert df.loc["eps23sy", "details"] == "table of 3 -> 3 positions, other values"
+    assert (df.loc[["delta23sx", "delta23sy", "eps23sy"], "change"] == "changed").all()
+    assert df.loc["eps23sz", "change"] == "same"
+    assert (diff(a, a).change == "same").all()
+
+
 def test_diff_names_a_moved_drawing_and_not_a_cost_redrawn_in_other_units(with_tolerances):
     """Which drawing a band is on is part of the loop: a changed drawing, description or note
     is listed (they were reported "same"); the same cost written in um instead of mm

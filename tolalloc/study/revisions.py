@@ -11,6 +11,7 @@ import re
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import tomlkit
 
@@ -362,6 +363,7 @@ def _details(a, b, name, ta, tb, k):
             x = x * k
         if not _equal(x, y):
             out.append(f"{label} {_text(x)} -> {_text(y)}")
+    out += _profile_details(ta, tb, k)
     ca, cb = a.cost_of(name), b.cost_of(name)
     if not _same_cost(ca, cb, k, (ta.half_width, tb.half_width / k)):
         ua, ub = a.drawing_units(name), b.drawing_units(name)
@@ -372,6 +374,22 @@ def _details(a, b, name, ta, tb, k):
         if x != y:
             out.append(f"{key} {_quoted(x)} -> {_quoted(y)}")
     return out
+
+
+def _profile_details(ta, tb, k) -> list[str]:
+    """A rail profile's own parameters, when both studies give the source that profile:
+    a series' degree, a period, a table's positions and values (``k``: a's unit in b's)."""
+    if ta.profile != tb.profile:
+        return []  # listed as "profile" already
+    if ta.profile == "polynomial" and ta.degree != tb.degree:
+        return [f"degree {ta.degree} -> {tb.degree}"]
+    if ta.profile == "periodic" and not _equal(ta.period_mm, tb.period_mm):
+        return [f"period_mm {ta.period_mm:g} -> {tb.period_mm:g}"]
+    if ta.profile == "table" and ta.table is not None and tb.table is not None:
+        old = np.column_stack([ta.table[:, 0], ta.table[:, 1] * k])
+        if old.shape != tb.table.shape or not np.allclose(old, tb.table, rtol=1e-12, atol=0.0):
+            return [f"table of {len(old)} -> {len(tb.table)} positions, other values"]
+    return []
 
 
 def _same_cost(ca, cb, k, bands) -> bool:
