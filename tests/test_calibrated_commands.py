@@ -296,6 +296,29 @@ def test_sensitivity_of_a_calibrated_study_with_sources_left_unbanded(cli, study
     assert "delta23y" in table.output and "without a band" in table.output
 
 
+def test_sensitivity_shows_error_a_coupled_fit_adds_where_there_was_none(cli, paper):
+    """A rigid fit turns the image about z to take out x errors, so the z turns (eps..z),
+    which move the paper's image in x only, get a y sensitivity; the table once left them
+    out (it kept rows with a raw sensitivity) and the JSON called them 0 % removed."""
+    import re
+
+    paper = paper.path
+
+    r = cli("sensitivity", paper, "--calibration", "rigid", "--json")
+    assert r.exit_code == 0, r.output
+    rec = {(x["name"], x["direction"]): x for x in json.loads(r.stdout)}
+    for name in ("eps12z", "eps23z", "eps15z", "eps56z"):
+        y = rec[name, "y"]
+        assert y["raw_max_px"] == 0 and y["max_abs_px"] == 0
+        assert y["calibrated_max_px"] > 1e-3 and y["removed_pct"] is None
+    assert rec["delta12y", "y"]["removed_pct"] == pytest.approx(100.0, abs=1e-6)  # an offset
+    text = cli("sensitivity", paper, "--calibration", "rigid").output
+    y_part = text.split("image y sensitivities")[1]
+    for name in ("eps12z", "eps15z"):
+        row = re.search(rf"{name}\b.*", y_part)[0]
+        assert row.rstrip(" │").endswith("added"), row
+
+
 # ---------------------------------------------------------------- review
 
 

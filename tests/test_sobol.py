@@ -39,6 +39,27 @@ def test_an_output_that_does_not_vary_is_left_out_and_the_others_ranked():
         sobol_indices(["x1", "x2", "x3"], None, flat, 64)
 
 
+def test_rounding_noise_and_a_fixed_error_are_constant_too():
+    """An output whose spread is rounding (a calibrated direction removed exactly) or a
+    fixed error (its variance rounding, not zero) is not ranked: SALib ranked its noise
+    as ST near 1."""
+    rng = np.random.default_rng(0)
+    outputs = {
+        "noise": lambda u: 1e-13 * rng.standard_normal(len(u)),
+        "fixed": lambda u: np.full(len(u), 0.066) + 0.066 * 1e-16 * rng.standard_normal(len(u)),
+        "tiny": lambda u: 2e-9 * u[:, 0],  # above the rounding: ranked
+    }
+    model = lambda u: ishigami(u) | {k: f(u) for k, f in outputs.items()}  # noqa: E731
+    indices, _ = sobol_indices(["x1", "x2", "x3"], None, model, 2**10, seed=3)
+    assert list(indices) == ["y", "tiny"]
+    np.testing.assert_allclose(indices["tiny"]["ST"], [1, 0, 0], atol=1e-9)
+
+
+def test_a_fixed_error_in_y_leaves_y_unranked(with_tolerances):
+    study = with_tolerances("delta12x = 10\ndelta56x = 5\ndelta56y = { value = 2.0 }\n")
+    assert sobol(study, 64, seed=1).constant == ["y"]
+
+
 def test_a_study_that_moves_the_image_in_x_only_is_ranked_in_x(with_tolerances, cli):
     """Only x errors (delta12x, delta56x): y has no indices and says so; review and sobol
     once refused the study ("output 'y' does not vary")."""

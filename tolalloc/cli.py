@@ -255,6 +255,11 @@ def load(study: Path, calibration: str | None = None):
         raise ParameterError("calibration", f"{calibration}: {exc.detail}") from None
 
 
+def _finite(record: dict) -> dict:
+    """``record`` with NaN as None (JSON has no NaN): a share with no raw to take it of."""
+    return {k: None if isinstance(v, float) and np.isnan(v) else v for k, v in record.items()}
+
+
 def emit_json(obj) -> None:
     sys.stdout.write(json.dumps(obj, indent=2, allow_nan=False) + "\n")
 
@@ -297,14 +302,18 @@ def sensitivity(
             if key not in per_source.index:  # no band: the calibration's columns leave it out
                 rec.update(dict.fromkeys(removed_keys), terms=[])
                 continue
-            rec.update(per_source.loc[key, removed_keys].to_dict())
+            rec.update(_finite(per_source.loc[key, removed_keys].to_dict()))
             mine = terms[(terms.source == rec["name"]) & (terms.direction == rec["direction"])]
             mine = mine[mine.term != ""]
-            rec["terms"] = mine[["term", *removed_keys]].to_dict(orient="records")
+            rec["terms"] = [_finite(t) for t in mine[["term", *removed_keys]].to_dict("records")]
         emit_json(records)
         return
     for direction, part in df.groupby("direction", sort=False):
-        part = part[part.max_abs > 0].sort_values(["kind", "share_pct"], ascending=[False, False])
+        shown = part.max_abs > 0
+        if calibrated:  # and what a fit that couples the directions adds where there was none
+            added = [per_source.calibrated_max_px.get((n, direction), 0.0) > 0 for n in part.name]
+            shown |= np.array(added, dtype=bool)
+        part = part[shown].sort_values(["kind", "share_pct"], ascending=[False, False])
         t = Table(title=f"{s.name}: image {direction} sensitivities, max over the field")
         cols = ["source", "kind", "max |S|", "unit", "max |S| px", "px unit", "share %"]
         cols += ["removed %"] if calibrated else []
@@ -315,7 +324,8 @@ def sensitivity(
             extra = []
             if calibrated:
                 banded = key in per_source.index
-                extra = [f"{per_source.loc[key, 'removed_pct']:.1f}" if banded else "-"]
+                pct = per_source.loc[key, "removed_pct"] if banded else None
+                extra = ["-" if pct is None else ("added" if np.isnan(pct) else f"{pct:.1f}")]
             t.add_row(
                 r.name,
                 r.kind,
@@ -331,7 +341,7 @@ def sensitivity(
         out.print(
             f"removed %: share of the largest sensitivity the {s.calibration.model} calibration "
             "removes (a rail profile: its largest term; negative: calibration adds error; "
-            "-: a source without a band).",
+            "added: it adds error where the source had none; -: a source without a band).",
             style="dim",
         )
 

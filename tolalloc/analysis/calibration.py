@@ -675,16 +675,29 @@ def removed_share(study, cal: Calibration, points=None) -> tuple:
     raw_px, calibrated_px : ndarray, shape (2, K)
         Pixels per drawing unit of each column's coefficient (max over points).
     removed_pct : ndarray, shape (2, K)
-        ``100 (1 - calibrated / raw)``; 0 where the raw sensitivity is zero.
+        :func:`removed_pct` of the two.
     names : list of str
         The columns (:attr:`Columns.names`).
     """
     fo = first_order(study, cal, points)
     raw = np.abs(to_pixels(study, fo.columns.J)).max(axis=1)
     calibrated = np.abs(to_pixels(study, fo.R)).max(axis=1)
+    return raw, calibrated, removed_pct(raw, calibrated), fo.columns.names
+
+
+#: A calibrated sensitivity at or below this (px per drawing unit) is the fit's rounding.
+ROUNDING_PX = 1e-12
+
+
+def removed_pct(raw, calibrated) -> np.ndarray:
+    """``100 (1 - calibrated / raw)``: negative where calibration adds error; 0 where
+    neither has any; NaN where only the calibrated one has (a fit that couples the
+    directions, rigid or similarity, adds error where the source had none)."""
+    raw, calibrated = np.asarray(raw, dtype=float), np.asarray(calibrated, dtype=float)
     with np.errstate(divide="ignore", invalid="ignore"):
-        removed = np.where(raw > 0, 100.0 * (1.0 - calibrated / raw), 0.0)
-    return raw, calibrated, removed, fo.columns.names
+        share = 100.0 * (1.0 - calibrated / raw)
+    added = np.where(calibrated > ROUNDING_PX, np.nan, 0.0)
+    return np.where(raw > 0, share, added)
 
 
 def calibrated_pixel_errors(

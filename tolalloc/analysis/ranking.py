@@ -103,10 +103,10 @@ def sobol_indices(
     # SALib's bootstrap treats a seed of 0 as "unseeded": derive a nonzero one.
     boot_seed = int(np.random.SeedSequence(seed).generate_state(1)[0]) + 1
     result = {}
-    if not any(np.std(y) > 0 for y in outputs.values()):
+    if not any(_varies(y) for y in outputs.values()):
         raise TolallocError("no output varies over the bands; nothing to rank")
     for key, y in outputs.items():
-        if not np.std(y) > 0:  # constant (a study whose errors move the image one way only)
+        if not _varies(y):  # constant (a study whose errors move the image one way only)
             continue
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", RuntimeWarning)
@@ -121,6 +121,16 @@ def sobol_indices(
         result[key] = dict(r) | {"names": problem.get("groups") and _unique(groups) or list(names)}
     t3 = time.perf_counter()
     return result, {"sample_s": t1 - t0, "model_s": t2 - t1, "analyze_s": t3 - t2}
+
+
+#: An output (px) whose spread over the bands is at most this is constant: what is left is
+#: rounding, such as a direction a calibration removes exactly (1e-13 px) or a fixed error
+#: (whose variance is rounding, not zero); SALib would rank that noise.
+CONSTANT_PX = 1e-9
+
+
+def _varies(y) -> bool:
+    return bool(np.ptp(y) > CONSTANT_PX)
 
 
 def _unique(items):

@@ -166,7 +166,9 @@ def calibration_table(study: Study, max_memory: int | str | None = None) -> pd.D
         ``term`` (``""`` for a source's own column), ``direction``,
         ``raw_max_px`` and ``calibrated_max_px`` (largest |sensitivity| over the
         field, pixels per drawing unit) and ``removed_pct``
-        (``100 (1 - calibrated / raw)``; negative where calibration adds error);
+        (``100 (1 - calibrated / raw)``; negative where calibration adds error, NaN
+        where it adds error to a column without any raw:
+        :func:`~tolalloc.analysis.calibration.removed_pct`);
         ``half_band``, the column's half-band (drawing units), and ``raw_band_px``,
         ``calibrated_band_px``: the largest error the column gives at its
         half-band, raw and after calibration, pixels.
@@ -180,8 +182,7 @@ def calibration_table(study: Study, max_memory: int | str | None = None) -> pd.D
         r, c, _, names = calibration.removed_share(study, study.calibration, study.field_mm[rows])
         raw = r if raw is None else np.maximum(raw, r)
         cal = c if cal is None else np.maximum(cal, c)
-    with np.errstate(divide="ignore", invalid="ignore"):  # as removed_share, of the maxima
-        removed = np.where(raw > 0, 100.0 * (1.0 - cal / raw), 0.0)
+    removed = calibration.removed_pct(raw, cal)  # as removed_share, of the maxima
     one = study.field_mm[:1]  # the bands do not depend on the points
     half = np.sqrt(np.diag(calibration.first_order(study, study.calibration, one).columns.band))
     rows = []
@@ -220,7 +221,7 @@ def removed_by_source(table: pd.DataFrame) -> pd.DataFrame:
     out = own.groupby(["source", "direction"], sort=False)[
         ["raw_max_px", "calibrated_max_px"]
     ].max()
-    raw, cal = out.raw_max_px.to_numpy(), out.calibrated_max_px.to_numpy()
-    with np.errstate(divide="ignore", invalid="ignore"):
-        out["removed_pct"] = np.where(raw > 0, 100.0 * (1.0 - cal / raw), 0.0)
+    from tolalloc.analysis.calibration import removed_pct  # it imports this module
+
+    out["removed_pct"] = removed_pct(out.raw_max_px, out.calibrated_max_px)
     return out
