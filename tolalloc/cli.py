@@ -99,8 +99,8 @@ class WholeConsole(Console):
         return max(self.width, total)
 
 
-out = WholeConsole()
-err = WholeConsole(stderr=True)
+out = WholeConsole(emoji=False)  # ":b:" in a message is text, not an emoji
+err = WholeConsole(stderr=True, emoji=False)
 
 StudyArg = Annotated[Path, typer.Argument(help="Study file (TOML).", show_default=False)]
 JsonOpt = Annotated[bool, typer.Option("--json", help="Print JSON for scripting.")]
@@ -793,7 +793,7 @@ def _print_allocation(result, out_file):
             "and a re-allocation would cost no less: they are kept unchanged."
         )
     if out_file is not None:
-        out.print(f"wrote {out_file}")
+        out.print(f"wrote {escape(str(out_file))}", highlight=False)
 
 
 @app.command()
@@ -897,7 +897,7 @@ def review(
         f"top sources {', '.join(result.top_sources())}",
         highlight=False,
     )
-    out.print(f"wrote {path} ({summary['wall_s']:.1f} s)", highlight=False)
+    out.print(f"wrote {escape(str(path))} ({summary['wall_s']:.1f} s)", highlight=False)
 
 
 #: The review's verdict as its status line says it.

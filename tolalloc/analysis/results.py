@@ -74,9 +74,12 @@ class SimulationResult:
         self.hist = stats.hist
         self.mean_px = stats.moments.mean
         self.std_px = stats.moments.std
-        # + 0.0: a worst |error| of exactly zero is folded as -0.0 where the errors are -0.0
+        # + 0.0: a worst |error| of exactly zero is folded as -0.0 where the errors are -0.0;
+        # a quantile interpolated in the maximum's bin can pass the maximum: held at it
         self.quantiles = {
-            d: {k: quantile(stats.hist[i], q) for k, q in QUANTILES.items()}
+            d: {
+                k: min(quantile(stats.hist[i], q), stats.max[i] + 0.0) for k, q in QUANTILES.items()
+            }
             | {"max": stats.max[i] + 0.0}
             for i, d in enumerate("xy")
         }
@@ -85,9 +88,9 @@ class SimulationResult:
         self.length_quantiles = None
         if stats.lengths is not None:
             h = stats.hist[2]
-            self.length_quantiles = {k: quantile(h, q) for k, q in QUANTILES.items()} | {
-                "max": stats.max[2] + 0.0
-            }
+            self.length_quantiles = {
+                k: min(quantile(h, q), stats.max[2] + 0.0) for k, q in QUANTILES.items()
+            } | {"max": stats.max[2] + 0.0}
 
     @property
     def yield_(self) -> float:

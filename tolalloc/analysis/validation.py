@@ -131,6 +131,8 @@ def validate(
                     source, direction, x, y, len(rows_d), fit, to_model, J[d], study, threshold_pct
                 )
             )
+    if not rows:
+        raise _data_error("no row has an x_px or y_px value: nothing to compare", path, "x_px")
     return pd.DataFrame(rows)
 
 

@@ -397,9 +397,15 @@ def load_study(path: str | os.PathLike) -> Study:
     except OSError as exc:
         raise StudyError(f"cannot read study file ({exc.strerror})", str(path)) from None
     try:
-        doc = tomllib.loads(raw.decode("utf-8"))
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
+        # utf-8-sig: a byte-order mark (some Windows editors write one) is not a statement
+        doc = tomllib.loads(raw.decode("utf-8-sig"))
+    except UnicodeDecodeError as exc:
         raise StudyError(f"not valid TOML: {exc}", str(path)) from None
+    except tomllib.TOMLDecodeError as exc:
+        hint = ""
+        if str(exc).startswith("Cannot overwrite a value"):
+            hint = " (a key given twice, or a table that sets a key already set)"
+        raise StudyError(f"not valid TOML: {exc}{hint}", str(path)) from None
     r = Reader(path)
     r.keys(doc, _TOP, "top level")
     meta = _parse_meta(r, doc)
