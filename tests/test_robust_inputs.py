@@ -48,3 +48,54 @@ def test_a_quantile_never_passes_the_maximum(paper, seed):
     for d in "xy":
         q = sim.quantiles[d]
         assert max(v for k, v in q.items() if k != "max") <= q["max"], (d, q)
+
+
+@pytest.mark.parametrize(
+    "old, new, key, words",
+    [
+        ("nx = 12", "nx = 1000000000", "[field] nx * ny", "at most 4,000,000"),
+        ("x_mm = [-100.0, 100.0]", "x_mm = [-100.0, 1e300]", "[field] x_mm[1]", "within +-1e+06"),
+        ("k1 = 8.64e-3", "k1 = 1e300", "[camera] k1", "within +-10"),
+        ("coverage = 3.0\n", "coverage = 1e-300\n", "[defaults] coverage", "from 0.1 to 100"),
+        ("delta12x = 10\n", "delta12x = { band = 10, coverage = 1e9 }\n", "coverage", "0.1 to"),
+    ],
+)
+def test_extreme_numbers_are_refused_at_load(paper_text, write_study, old, new, key, words):
+    """Each loaded and ended in a MemoryError (a grid of 10^10 points, built before any check)
+    or in NaN and an internal error at the JSON (exit 1)."""
+    assert old in paper_text
+    with pytest.raises(tolalloc.StudyError) as info:
+        tolalloc.load_study(write_study(paper_text.replace(old, new, 1)))
+    assert key in info.value.key and words in info.value.detail, info.value
+
+
+def test_a_grid_at_the_limit_loads(paper_text, write_study):
+    from tolalloc.study.reader import MAX_POINTS
+
+    text = paper_text.replace("nx = 12", f"nx = {MAX_POINTS // 11}")
+    assert len(tolalloc.load_study(write_study(text)).field_mm) == 11 * (MAX_POINTS // 11)
+
+
+def test_a_rail_table_beyond_any_band_is_refused(paper_text, write_study, tmp_path):
+    (tmp_path / "t.csv").write_text("position_mm,value\n-150,0\n0,1e300\n150,0\n")
+    text = paper_text.replace(
+        "eps23sx = { band = 5, lock = true }", 'eps23sx = { profile = "table", table = "t.csv" }'
+    )
+    with pytest.raises(tolalloc.StudyError) as info:
+        tolalloc.load_study(write_study(text))
+    assert info.value.key == "[tolerances] eps23sx.table" and "at most" in info.value.detail
+
+
+def test_evaluate_refuses_errors_and_points_beyond_any_machine(paper):
+    import pandas as pd
+
+    from tolalloc.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="delta12x: expected at most 1e[+]06 um"):
+        tolalloc.evaluate(paper, pd.DataFrame({"delta12x": [1e300]}))
+    with pytest.raises(ParameterError, match="eps15y: expected at most 162000 arcsec"):
+        tolalloc.evaluate(paper, pd.DataFrame({"eps15y": [1e12]}))
+    with pytest.raises(ParameterError, match="within [+]-1e[+]06 mm"):
+        tolalloc.evaluate(paper, pd.DataFrame({"delta12x": [1.0]}), [[0.0, 1e300]])
+    ok = tolalloc.evaluate(paper, pd.DataFrame({"delta12x": [1e6]}), [[0.0, 0.0]])
+    assert ok.err_x_mm.notna().all() and ok.err_y_mm.notna().all()

@@ -9,6 +9,7 @@ import numpy as np
 
 from tolalloc import arguments
 from tolalloc.errors import ParameterError, StudyError
+from tolalloc.study.reader import MAX_COORD_MM
 
 if TYPE_CHECKING:
     from numpy.typing import ArrayLike
@@ -44,6 +45,11 @@ def check_points(
         rail position outside the rail's travel.
     """
     P = arguments.points(parameter, points)
+    if np.abs(P).max() > MAX_COORD_MM:  # their images overflow
+        message = f"expected coordinates within +-{MAX_COORD_MM:g} mm, got {np.abs(P).max():g}"
+        if path is not None:
+            raise StudyError(message, path)
+        raise ParameterError(parameter, message)
     q, _, z_c = study.model.camera_points(np.zeros((1, len(study.sources))), P)
     f = study.camera.focal_length_mm
     rail = study.chain.rail_joint

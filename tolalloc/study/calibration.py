@@ -354,21 +354,23 @@ def _target(r: Reader, t) -> np.ndarray:
         r.keys(t, ("points",), w)
         return _point_list(r, t["points"], f"{w}.points", 1)
     r.keys(t, ("x_mm", "y_mm", "nx", "ny"), w)
-    axes = []
+    axes, count = [], 1
     for key, n_key in (("x_mm", "nx"), ("y_mm", "ny")):
-        lo, hi = r.numbers(t, key, w, 2)
+        lo, hi = r.coordinates(t, key, w)
         n = r.integer(t, n_key, w, minimum=1)
         if lo > hi or (lo == hi and n > 1):
             r.fail(f"{w}.{key}", f"expected [low, high] with low < high, got [{lo}, {hi}]")
-        axes.append(np.linspace(lo, hi, n))
-    X, Y = np.meshgrid(*axes, indexing="ij")
+        axes.append((lo, hi, n))
+        count *= n
+    r.count_points(count, f"{w} nx * ny")
+    X, Y = np.meshgrid(*(np.linspace(*a) for a in axes), indexing="ij")
     return np.column_stack([X.ravel(), Y.ravel()])
 
 
 def _point_list(r: Reader, pts, where: str, minimum: int) -> np.ndarray:
     if not isinstance(pts, list) or len(pts) < minimum:
         r.fail(where, f"expected a list of at least {minimum} [x_mm, y_mm] pairs")
-    return np.array([r.numbers({"p": p}, "p", f"{where}[{i}]", 2) for i, p in enumerate(pts)])
+    return np.array([r.coordinates({"p": p}, "p", f"{where}[{i}]") for i, p in enumerate(pts)])
 
 
 def default_target(field_mm) -> np.ndarray:

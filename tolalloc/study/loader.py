@@ -561,7 +561,7 @@ def _parse_camera(r: Reader, doc):
     r.keys(t, keys, "[camera]")
     return LineScanCamera(
         focal_length_mm=r.number(t, "focal_length_mm", "[camera]", check="positive"),
-        k1=r.number(t, "k1", "[camera]", 0.0),
+        k1=_k1(r, t),
         pixel_pitch_mm=r.number(t, "pixel_pitch_mm", "[camera]", check="positive"),
         scan_pitch_mm=r.number(t, "scan_pitch_mm", "[camera]", check="positive"),
     )
@@ -581,18 +581,31 @@ def _parse_field(r: Reader, doc):
         if not isinstance(pts, list) or not pts:
             r.fail("[field] points", "expected a non-empty list of [x_mm, y_mm] pairs")
         return np.array(
-            [r.numbers({"p": p}, "p", f"[field] points[{i}]", 2) for i, p in enumerate(pts)]
+            [r.coordinates({"p": p}, "p", f"[field] points[{i}]") for i, p in enumerate(pts)]
         )
     r.keys(t, ("x_mm", "y_mm", "nx", "ny"), "[field]")
-    x_lo, x_hi = r.numbers(t, "x_mm", "[field]", 2)
-    y_lo, y_hi = r.numbers(t, "y_mm", "[field]", 2)
+    x_lo, x_hi = r.coordinates(t, "x_mm", "[field]")
+    y_lo, y_hi = r.coordinates(t, "y_mm", "[field]")
     nx = r.integer(t, "nx", "[field]", 11, minimum=1)
     ny = r.integer(t, "ny", "[field]", 11, minimum=1)
     for key, lo, hi, n in (("x_mm", x_lo, x_hi, nx), ("y_mm", y_lo, y_hi, ny)):
         if lo > hi or (lo == hi and n > 1):
             r.fail(f"[field] {key}", f"expected [low, high] with low < high, got [{lo}, {hi}]")
+    r.count_points(nx * ny, "[field] nx * ny")
     X, Y = np.meshgrid(np.linspace(x_lo, x_hi, nx), np.linspace(y_lo, y_hi, ny), indexing="ij")
     return np.column_stack([X.ravel(), Y.ravel()])
+
+
+#: |k1| beyond this is no lens: at the edge of a normal field (u ~ 0.3) it would move the
+#: image by more than its own size.
+MAX_K1 = 10.0
+
+
+def _k1(r: Reader, t: dict) -> float:
+    k1 = r.number(t, "k1", "[camera]", 0.0)
+    if not abs(k1) <= MAX_K1:
+        r.fail("[camera] k1", f"expected a radial distortion within +-{MAX_K1:g}, got {k1:g}")
+    return k1
 
 
 def _parse_budget(r: Reader, doc):
@@ -690,7 +703,9 @@ def _check_magnitudes(r: Reader, study: Study):
         most = limit * u.factor(unit, kind) / u.factor(drawing, kind)
         fixed = tol.value is not None  # a fixed error is its own band
         extent = abs(tol.value) if fixed else max(abs(tol.lower), abs(tol.upper))
-        for key, value in (("value" if fixed else "band", extent), ("max", tol.max_band or 0.0)):
+        table = 0.0 if tol.table is None else float(np.abs(tol.table[:, 1]).max())
+        checked = (("value" if fixed else "band", extent), ("max", tol.max_band or 0.0))
+        for key, value in checked + (("table", table),):
             if value > most:
                 r.fail(
                     f"[tolerances] {name}.{key}",

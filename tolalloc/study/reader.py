@@ -9,6 +9,11 @@ import math
 from tolalloc.errors import StudyError
 
 _MISSING = object()
+#: The most points a grid ([field], a calibration target) may have: 2000 x 2000. A study
+#: of that many loads in about 0.5 GB; every analysis then streams over it.
+MAX_POINTS = 4_000_000
+#: Object coordinates beyond this (mm, 1 km) are no part of a machine: their images overflow.
+MAX_COORD_MM = 1e6
 
 
 def describe(value) -> str:
@@ -105,6 +110,27 @@ class Reader:
         if not isinstance(value, list) or len(value) != length:
             self.fail(loc, f"expected a list of {length} numbers, got {describe(value)}")
         return tuple(self.as_number(v, f"{loc}[{i}]") for i, v in enumerate(value))
+
+    def coordinates(self, table: dict, key: str, where: str, length: int = 2):
+        """:meth:`numbers` that are object coordinates, mm: within :data:`MAX_COORD_MM`."""
+        values = self.numbers(table, key, where, length)
+        for i, v in enumerate(values):
+            if not abs(v) <= MAX_COORD_MM:
+                self.fail(
+                    f"{where} {key}[{i}]",
+                    f"expected a coordinate within +-{MAX_COORD_MM:g} mm, got {v!r}",
+                )
+        return values
+
+    def count_points(self, n: int, where: str) -> None:
+        """A grid of ``n`` points, refused beyond :data:`MAX_POINTS` before it is built."""
+        if n > MAX_POINTS:
+            self.fail(
+                where,
+                f"a grid of {n:,} points; at most {MAX_POINTS:,} (each is evaluated for every "
+                "machine, and the grid alone would take memory beyond any limit): use a coarser "
+                "grid",
+            )
 
     def string(self, table: dict, key: str, where: str, default=_MISSING, choices=None) -> str:
         value = table.get(key, default)

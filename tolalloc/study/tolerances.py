@@ -161,7 +161,8 @@ def _parse_band(r: Reader, name: str, entry: dict, defaults: dict, rail) -> Tole
         r.fail(f"{loc}.band", "missing required key (or give a fixed 'value')")
     lo, hi = _band(r, entry["band"], f"{loc}.band")
     dist = r.string(entry, "distribution", loc, defaults["distribution"], DISTRIBUTIONS)
-    coverage = r.number(entry, "coverage", loc, defaults["coverage"], "positive")
+    coverage = _coverage(r, r.number(entry, "coverage", loc, defaults["coverage"], "positive"),
+                         f"{loc} coverage")  # fmt: skip
     shift = r.number(entry, "shift", loc, 0.0)
     if "shift_fraction" in entry:
         if "shift" in entry:
@@ -236,8 +237,10 @@ def parse_tolerances(r: Reader, doc: dict, sources, rail=None, joints=None) -> d
         "distribution": r.string(
             defaults_table, "distribution", "[defaults]", DEFAULTS["distribution"], DISTRIBUTIONS
         ),
-        "coverage": r.number(
-            defaults_table, "coverage", "[defaults]", DEFAULTS["coverage"], "positive"
+        "coverage": _coverage(
+            r,
+            r.number(defaults_table, "coverage", "[defaults]", DEFAULTS["coverage"], "positive"),
+            "[defaults] coverage",
         ),
         "costs": parse_cost_defaults(r, doc),
     }
@@ -251,6 +254,18 @@ def parse_tolerances(r: Reader, doc: dict, sources, rail=None, joints=None) -> d
         joint = joints.get(_SOURCE.fullmatch(name).group(2), {})
         out[name] = parse_tolerance(r, name, entry, defaults, rail if on_rail else None, joint)
     return out
+
+
+#: A band is ``coverage`` standard deviations (or a normal's truncation point): from a
+#: tenth of one to a hundred, beyond which a band says nothing of its spread.
+COVERAGE_RANGE = (0.1, 100.0)
+
+
+def _coverage(r: Reader, value: float, loc: str) -> float:
+    lo, hi = COVERAGE_RANGE
+    if not lo <= value <= hi:
+        r.fail(loc, f"expected a coverage from {lo:g} to {hi:g} standard deviations, got {value:g}")
+    return value
 
 
 def unknown_source(name: str, sources, joints=()) -> str:
