@@ -126,3 +126,47 @@ def test_workers_lost_for_good_end_in_one_clear_error(paper, fault_backend):
     fault_backend.retries = 1
     with pytest.raises(TolallocError, match="lost its workers|no workers left"):
         list(fault_backend.map(always_dies, paper, [(k,) for k in range(4)]))
+
+
+@pytest.mark.parametrize("address", ["foo://", "notanaddress"])
+def test_a_malformed_scheduler_address_is_a_parameter_error(address):
+    """It was an internal ValueError (exit 1)."""
+    from tolalloc.errors import ParameterError
+
+    with pytest.raises(ParameterError) as info:
+        DaskBackend(address)
+    assert info.value.parameter == "scheduler" and address in str(info.value)
+
+
+def test_a_server_that_is_no_scheduler_is_given_up_on(monkeypatch):
+    """A port held by another kind of server: the client waited for ever (dask's own timeout
+    does not cover the handshake); another answered garbage, read as a 3 EiB message."""
+    import socket
+    import threading
+    import time
+
+    from tolalloc.analysis import backends
+    from tolalloc.errors import ParameterError
+
+    held = []
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen()
+
+    def accept():  # accepts, then says nothing
+        while True:
+            try:
+                held.append(server.accept()[0])
+            except OSError:
+                return
+
+    threading.Thread(target=accept, daemon=True).start()
+    monkeypatch.setattr(backends, "CONNECT_S", 2.0)
+    address = f"tcp://127.0.0.1:{server.getsockname()[1]}"
+    t = time.perf_counter()
+    with pytest.raises(ParameterError, match="no Dask scheduler answered within 2 s") as info:
+        DaskBackend(address)
+    assert info.value.parameter == "scheduler" and time.perf_counter() - t < 10
+    server.close()
+    for conn in held:
+        conn.close()

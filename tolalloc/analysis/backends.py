@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import collections
 import os
+import threading
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 
@@ -72,6 +73,39 @@ class LocalBackend:
         """Nothing to release: each run's threads end with it."""
 
 
+#: Seconds a scheduler has to answer. dask's own connect timeout does not cover the
+#: handshake: a server of another kind on the port held the connection for ever.
+CONNECT_S = 20.0
+
+
+def _connect(client_class, scheduler: str):
+    """A Client of ``scheduler``, or a ParameterError: a wrong address, a server that is no
+    Dask scheduler (which can answer garbage, read as a 3 EiB message) or none in time.
+
+    In a daemon thread, so that a connection that never completes is left behind."""
+    box = {}
+
+    def connect():
+        try:
+            box["client"] = client_class(scheduler, timeout=5)
+        except Exception as exc:  # noqa: BLE001 - any failure to connect is the address's
+            box["error"] = exc
+
+    thread = threading.Thread(target=connect, name="tolalloc-dask-connect", daemon=True)
+    thread.start()
+    thread.join(CONNECT_S)
+    if "client" in box:
+        return box["client"]
+    if thread.is_alive():
+        why = f"no Dask scheduler answered within {CONNECT_S:g} s"
+    else:
+        exc = box["error"]
+        why = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+    raise ParameterError(
+        "scheduler", f"cannot use {scheduler!r} as a Dask scheduler ({why[:300]})"
+    ) from None
+
+
 class DaskBackend:
     """dask.distributed: an existing cluster at ``scheduler``, or a LocalCluster here.
 
@@ -105,7 +139,7 @@ class DaskBackend:
                 )
                 self.client = Client(self.cluster)
             else:
-                self.client = Client(scheduler, timeout=5)
+                self.client = _connect(Client, scheduler)
         except OSError as exc:
             raise ParameterError("scheduler", f"cannot reach the Dask scheduler ({exc})") from None
         self._shipped = {}
