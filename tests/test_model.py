@@ -363,7 +363,7 @@ def test_the_profile_path_refuses_errors_that_do_not_fit_its_rail(paper):
     machines = space.map(np.random.default_rng(5).random((5, space.dimension)))
     P = paper.field_mm
     for bad in (machines.errors[:, :-1], machines.errors[:4], machines.errors[:, :, None]):
-        with pytest.raises(ValueError, match=r"errors must be \(5, 36\)"):
+        with pytest.raises(ValueError, match=r"errors must be \(5, 36\)|shape \(n, 36\)"):
             paper.model.image_error(bad, P, machines.rail)
 
 
@@ -558,3 +558,28 @@ def test_profile_kernel_breaks_a_newton_cycle(paper):
     ex, ey = paper.model.image_error(np.zeros((1, len(paper.sources))), [[1.0, 0.0]], rail)
     assert ex[0, 0] == pytest.approx(-1.0, abs=1e-12)  # image x = -q = 0 where x = 1
     assert ey[0, 0] == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("shape", [(2, 35), (3, 37), (3, 1), (2, 36, 1)])
+def test_the_model_refuses_error_vectors_of_another_width(paper, shape):
+    """A (2, 35) array was read on: machine 0 got machine 1's first value as its last
+    source (1 mm of x error for a machine without error)."""
+    from tolalloc.errors import ParameterError
+
+    for call in (paper.model.image_error, paper.model.image_error_array):
+        with pytest.raises(ParameterError, match=r"shape \(n, 36\)") as info:
+            call(np.zeros(shape), paper.field_mm)
+        assert info.value.parameter == "errors"
+
+
+def test_the_model_refuses_points_of_another_shape(paper):
+    from tolalloc.errors import ParameterError
+
+    for call in (
+        lambda P: paper.model.image_error(np.zeros((1, 36)), P),
+        paper.model.jacobian,
+    ):
+        with pytest.raises(ParameterError, match=r"shape \(m, 2\)"):
+            call(np.zeros((4, 3)))
+    one = paper.model.image_error(np.zeros(36), [10.0, 20.0])  # one machine, one point
+    assert one[0].shape == (1, 1) and one[0][0, 0] == 0.0

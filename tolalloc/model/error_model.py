@@ -17,6 +17,7 @@ from concurrent.futures import ThreadPoolExecutor, wait
 
 import numpy as np
 
+from tolalloc.errors import ParameterError
 from tolalloc.model.camera import LineScanCamera
 from tolalloc.model.chain import Chain
 from tolalloc.model.kernel_inputs import ChainFrames, Imaging
@@ -54,8 +55,15 @@ def _helpers(count: int) -> ThreadPoolExecutor:
 
 
 def _as_points(points):
+    return np.column_stack([(P := _points_2d(points))[:, 0], P[:, 1], np.zeros(len(P))])
+
+
+def _points_2d(points) -> np.ndarray:
+    """Object points as (m, 2) floats; another shape is refused, not read otherwise."""
     P = np.atleast_2d(np.asarray(points, dtype=float))
-    return np.column_stack([P[:, 0], P[:, 1], np.zeros(len(P))])
+    if P.ndim != 2 or P.shape[1] != 2:
+        raise ParameterError("points", f"expected x_mm, y_mm of shape (m, 2), got {P.shape}")
+    return P
 
 
 class ErrorModel:
@@ -242,7 +250,7 @@ class ErrorModel:
         is kept whatever its size, up to :data:`KEPT_FIELDS` - 1 used before it if small
         (the least recently used goes first).
         """
-        P = np.atleast_2d(np.asarray(points, dtype=float))
+        P = _points_2d(points)
         kept = self._ideal  # most recently used first; one tuple: a thread reads old or new
         for k, (field, ideal) in enumerate(kept):
             if field.shape == P.shape and np.array_equal(field, P):
@@ -260,6 +268,7 @@ class ErrorModel:
         See :meth:`camera_points` for the arguments. Errors constant along the
         rail take the fused kernel of :mod:`tolalloc.model.kernels`.
         """
+        self._check_errors(errors)
         x_ideal, y_ideal = self._ideal_image(points)
         if rail is None:
             return self._kernel(errors, points, x_ideal[0], y_ideal[0])
@@ -268,9 +277,21 @@ class ErrorModel:
         x_img, y_img = self.image(errors, points, rail)
         return x_img - x_ideal, y_img - y_ideal
 
+    def _check_errors(self, errors) -> None:
+        """Error vectors of shape (n, S) (or one, (S,)): another width would be read as
+        other machines' values (a (2, 35) array took machine 1's first as machine 0's last)."""
+        shape = np.shape(errors)
+        if len(shape) not in (1, 2) or shape[-1] != len(self.sources):
+            raise ParameterError(
+                "errors",
+                f"expected error vectors of shape (n, {len(self.sources)}) in the order of "
+                f"sources, got {shape}",
+            )
+
     def image_error_array(self, errors, points, rail=None) -> np.ndarray:
         """:meth:`image_error` as one array ``(2, n, m)``, mm: the same numbers as
         ``np.stack(image_error(...))``, which the profile kernel writes in place (no copy)."""
+        self._check_errors(errors)
         if isinstance(rail, RailProfiles):
             x_ideal, y_ideal = self._ideal_image(points)
             n, m = np.atleast_2d(errors).shape[0], len(x_ideal[0])
@@ -311,7 +332,8 @@ class ErrorModel:
             d err_y / d source in image-plane mm per mm or per rad.
         """
         P = _as_points(points)
-        q0, y_c, z_c = (a[0] for a in self.camera_points(np.zeros((1, len(self.sources))), P))
+        zero = np.zeros((1, len(self.sources)))
+        q0, y_c, z_c = (a[0] for a in self.camera_points(zero, P[:, :2]))
         frames, object2base, camera2base = self.chain.nominal_frames(q0)
         p_base = np.einsum("mij,mj->mi", object2base[:, :3, :3], P) + object2base[:, :3, 3]
         base2camera = invert(camera2base)
