@@ -15,7 +15,8 @@ from conftest import CHROMIUM_ARGS as ARGS
 import tolalloc
 from tolalloc.report.review import run_review
 
-MAX_PAGES = 8  # 7 now (described sources); 11, with stranded headings, before issue 13
+MAX_PAGES = 10  # 10 (described sources) since tables fit the page: 7 when they overflowed,
+# and the browser shrank the whole document to fit them (to about 65 %); 11 before issue 13
 
 
 def _need(module, what):
@@ -130,3 +131,28 @@ def test_print_keeps_headings_with_their_text(browser_page):
     assert stranded == []
     last = [s.strip() for s in pdf.pages[-1].extract_text().splitlines() if s.strip()]
     assert "Provenance" in last and any(s.startswith("date") for s in last)  # not split
+
+
+def test_printed_tables_fit_the_page_with_long_notes(browser_page, tmp_path):
+    """Text cells kept on one line (print CSS) pushed the Sobol table's last columns and a
+    long note off an A4 page; text now wraps, numbers stay whole."""
+    from test_report_drawings import described_text
+
+    long = "checked on the CMM after anodising; shims allowed up to 0.05 mm per AI-77 " * 2
+    text = described_text().replace("scraped after welding", long.strip())
+    text = text.replace('description = "camera bracket"', f'description = "{long.strip()}"')
+    path = tmp_path / "line_scan_paper.toml"
+    path.write_text(text)
+    review = run_review(tolalloc.load_study(path), samples=2048, sobol_samples=64, seed=5)
+    html = tmp_path / "report.html"
+    html.write_text(review.to_html())
+    page = browser_page.context.browser.new_page()
+    page.set_viewport_size({"width": 703, "height": 900})  # A4's width less the 12 mm margins
+    page.goto(html.as_uri())
+    page.emulate_media(media="print")
+    width = page.evaluate("document.body.clientWidth")
+    rights = page.eval_on_selector_all(
+        "table", "ts => ts.map(t => [t.id, Math.ceil(t.getBoundingClientRect().right)])"
+    )
+    assert rights and all(right <= width + 1 for _, right in rights), (width, rights)
+    page.close()
