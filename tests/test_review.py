@@ -341,3 +341,17 @@ def test_the_verdict_card_reads_as_a_sentence(review_html):
     with mock.patch.object(type(review), "verdict", property(lambda self: "marginal")):
         page = review.to_html()  # the target inside the yield's interval
     assert page.split('id="verdict">')[1].split("<")[0] == "MARGINAL"
+
+
+def test_the_s1_sums_say_how_they_are_taken(review_html):
+    """The report's sums counted negative S1 as 0 without saying so, and so disagreed with
+    the plain sum of sobol --json's indices."""
+    import re
+
+    review, html, _ = review_html
+    records = review.sobol.to_dict()["indices"]
+    sums = {d: sum(max(r["S1"], 0.0) for r in records if r["output"] == d) for d in "xy"}
+    said = re.search(r"S1 sums to ([\d.]+) \(x\) and ([\d.]+) \(y\), negative estimates", html)
+    assert said, "the sentence is gone"
+    assert [float(v) for v in said.groups()] == [round(sums["x"], 2), round(sums["y"], 2)]
+    assert "counted as 0" in html

@@ -99,3 +99,56 @@ def test_evaluate_refuses_errors_and_points_beyond_any_machine(paper):
         tolalloc.evaluate(paper, pd.DataFrame({"delta12x": [1.0]}), [[0.0, 1e300]])
     ok = tolalloc.evaluate(paper, pd.DataFrame({"delta12x": [1e6]}), [[0.0, 0.0]])
     assert ok.err_x_mm.notna().all() and ok.err_y_mm.notna().all()
+
+
+@pytest.mark.parametrize(
+    "line",
+    [
+        'status = "maybe"',
+        "verified_yield = 1.7",
+        "verdict_ci = [0.5, 0.99, 0.996]",
+        "yield_ci = [0.99, 0.5]",
+        "budget_x_px = -1.5",
+        'method = "magic"',
+        'date = "yesterday"',
+        'verified_seed = "abc"',
+        "seed = -1",
+        "samples = 2.5",
+        "yield_target = 1.0",
+        "cost = nan",
+        'parent_revision = "B/../Z"',
+        "surrogate_scale = 0",
+        "tolalloc_version = 1",
+    ],
+)
+def test_a_revision_record_is_checked_as_allocate_writes_it(paper_text, write_study, line):
+    """Each of these loaded: the provenance a reviewer relies on, unchecked."""
+    key = line.split(" = ")[0]
+    with pytest.raises(tolalloc.StudyError) as info:
+        tolalloc.load_study(write_study(paper_text + f"\n[revision]\n{line}\n"))
+    assert info.value.key == f"[revision] {key}" and "expected" in info.value.detail
+
+
+def test_a_record_as_allocate_writes_it_loads(paper_text, write_study):
+    record = """
+[revision]
+parent_revision = "A"
+date = "2026-12-14"
+method = "rss"
+budget_x_px = 2.0
+budget_y_px = inf
+yield_target = 0.9973
+cost = 12.5
+status = "unverified"
+verified_yield = 0.9968
+yield_ci = [0.995, 0.998]
+samples = 16384
+verified_samples = 8192
+verdict_ci = [0.994, 0.999]
+seed = 0
+verified_seed = "12345678901234567890"
+surrogate_scale = 0.93
+tolalloc_version = "0.1.0"
+"""
+    study = tolalloc.load_study(write_study(paper_text + record))
+    assert study.record["status"] == "unverified" and study.record["budget_y_px"] == float("inf")

@@ -8,7 +8,9 @@ file, the key and what was expected; nothing is half-loaded.
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
+import math
 import os
 import re
 import tomllib
@@ -498,7 +500,64 @@ def _parse_record(r: Reader, doc) -> dict:
     sha = t.get("parent_sha256")
     if sha is not None and not (isinstance(sha, str) and re.fullmatch(r"[0-9a-f]{64}", sha)):
         r.fail("[revision] parent_sha256", f"expected 64 hex digits (SHA-256), got {sha!r}")
+    for key, value in t.items():  # the provenance a reviewer relies on: each as written
+        problem = _RECORD_CHECKS.get(key, lambda v: None)(value)
+        if problem:
+            r.fail(f"[revision] {key}", f"expected {problem}, got {value!r}")
     return dict(t)
+
+
+def _number(v) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool) and not math.isnan(v)
+
+
+def _whole(v) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool) and v >= 0
+
+
+def _date(v) -> bool:
+    try:
+        dt.date.fromisoformat(v)
+    except (TypeError, ValueError):
+        return False
+    return True
+
+
+def _interval(v) -> bool:
+    return (
+        isinstance(v, list) and len(v) == 2 and all(_number(x) and 0 <= x <= 1 for x in v)
+        and v[0] <= v[1]
+    )  # fmt: skip
+
+
+#: Per ``[revision]`` key, what it must be (None when it is), as allocate writes it.
+_RECORD_CHECKS = {
+    "parent_revision": lambda v: (
+        None
+        if isinstance(v, str) and _REVISION.match(v)
+        else ("a revision (letters, digits, '_', '.' or '-')")
+    ),
+    "date": lambda v: None if _date(v) else "a date YYYY-MM-DD",
+    "method": lambda v: None if v in ("rss", "wc") else "'rss' or 'wc'",
+    "budget_x_px": lambda v: None if _number(v) and v > 0 else "a budget > 0 (px)",
+    "budget_y_px": lambda v: None if _number(v) and v > 0 else "a budget > 0 (px)",
+    "yield_target": lambda v: None if _number(v) and 0 < v < 1 else "a fraction between 0 and 1",
+    "cost": lambda v: None if _number(v) and 0 <= v < math.inf else "a finite cost >= 0",
+    "status": lambda v: None if v in ("verified", "unverified") else "'verified' or 'unverified'",
+    "verified_yield": lambda v: None if _number(v) and 0 <= v <= 1 else "a fraction 0 to 1",
+    "yield_ci": lambda v: None if _interval(v) else "[low, high], fractions 0 to 1, low <= high",
+    "verdict_ci": lambda v: None if _interval(v) else "[low, high], fractions 0 to 1, low <= high",
+    "samples": lambda v: None if _whole(v) else "a whole number of machines",
+    "verified_samples": lambda v: None if _whole(v) else "a whole number of machines",
+    "seed": lambda v: None if _whole(v) else "a whole number >= 0",
+    "verified_seed": lambda v: (
+        None
+        if isinstance(v, str) and (v == "" or v.isdigit())
+        else ("a seed as text (digits), or empty")
+    ),
+    "surrogate_scale": lambda v: None if _number(v) and 0 < v < math.inf else "a number > 0",
+    "tolalloc_version": lambda v: None if isinstance(v, str) else "a version string",
+}
 
 
 def check_parent(study: Study, warn: bool = True) -> tuple[str, str | None]:
