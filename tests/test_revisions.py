@@ -218,7 +218,16 @@ def test_diff_names_a_moved_drawing_and_not_a_cost_redrawn_in_other_units(with_t
     )
     df = diff(a, b, check=False).set_index("name")
     assert df.loc["delta12x", "details"] == 'drawing "LS-1200" -> "LS-1201"; unit mm -> um'
-    assert df.loc["delta12x", "cost_change"] == pytest.approx(0.0, abs=1e-12)
+    assert df.loc["delta12x", "cost_change"] == 0.0
+    c = with_tolerances(
+        'eps15y = { band = 0.008, cost = { model = "reciprocal", B = 0.003 } }\n',
+        "c.toml",
+        replace=[('angular = "arcsec"', 'angular = "deg"')],
+    )
+    d = with_tolerances('eps15y = { band = 28.8, cost = { model = "reciprocal", B = 10.8 } }\n')
+    row = diff(c, d, check=False).set_index("name").loc["eps15y"]
+    assert row.old_cost != row.new_cost  # 0.375 in deg, 0.375 + 5.6e-17 in arcsec
+    assert row.cost_change == 0.0 and row.details == "unit deg -> arcsec"  # was +5.6e-17
     assert df.loc["eps15y", "details"] == (
         'description "flatness of the face" -> "parallelism of the face"'
     )

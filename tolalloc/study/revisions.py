@@ -350,8 +350,15 @@ def _row(a, b, name):
         "details": "; ".join(details),
         "old_cost": old_cost,
         "new_cost": new_cost,
-        "cost_change": new_cost - old_cost,
+        "cost_change": _change_of(old_cost, new_cost),
     }
+
+
+def _change_of(old: float, new: float) -> float:
+    """``new - old``, 0 where it is rounding (a band redrawn in other units prices at
+    ``B / T`` computed in each unit: +5.6e-17 for no change)."""
+    change = new - old
+    return 0.0 if abs(change) <= 1e-12 * max(abs(old), abs(new)) else change
 
 
 def _details(a, b, name, ta, tb, k):
