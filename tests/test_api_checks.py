@@ -158,7 +158,7 @@ def test_jacobian_px_refuses_points_the_machine_does_not_scan(study):
 def test_too_many_workers_are_blamed_not_the_memory_limit(with_tolerances):
     s = with_tolerances(TWO)
     words = raises_parameter("workers", tolalloc.simulate, s, 100, workers=10**6)
-    assert "1000000 workers" in words and "fewer workers" in words
+    assert "1000000 blocks at once (a block per worker)" in words and "fewer workers" in words
     raises_parameter("max_memory", tolalloc.simulate, s, 100, max_memory=2**27, workers=1)
 
 

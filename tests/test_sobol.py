@@ -227,3 +227,25 @@ def test_sobol_no_tolerances(cli, paper_text, write_study):
     path = write_study(paper_text.split("[tolerances]")[0] + "[tolerances]\n")
     result = cli("sobol", path, "--samples", "64")
     assert result.exit_code == 2 and "no tolerances to vary" in result.output
+
+
+@pytest.mark.parametrize("name", ["line_scan_paper", "line_scan_paper_calibrated"])
+@pytest.mark.parametrize("concurrent", [1, 2])
+def test_the_memory_a_refusal_quotes_is_enough(name, concurrent):
+    """The quoted minimum was rounded down (344 MiB refused with "needs at least 344 MiB"),
+    the check ran for one block where the run then took two, and a calibrated study was
+    quoted a block's need, not the whole field's."""
+    import re
+
+    from conftest import ROOT
+
+    from tolalloc.analysis.ranking import check_sobol
+    from tolalloc.errors import ParameterError
+
+    study = tolalloc.load_study(ROOT / "studies" / f"{name}.toml")
+    with pytest.raises(ParameterError) as info:
+        check_sobol(study, 64, max_memory="300M", concurrent=concurrent)
+    mib = float(re.search(r"needs at least ([\d.]+) MiB", str(info.value))[1])
+    check_sobol(study, 64, max_memory=f"{mib}M", concurrent=concurrent)  # enough
+    with pytest.raises(ParameterError):
+        check_sobol(study, 64, max_memory=f"{mib - 1}M", concurrent=concurrent)

@@ -156,12 +156,17 @@ def default_memory() -> int:
     return max(MIN_MEMORY, int(total) // 4)
 
 
-def format_bytes(n: float) -> str:
-    """``n`` bytes as ``"1.5 GiB"``, ``"200 MiB"``."""
+def format_bytes(n: float, up: bool = False) -> str:
+    """``n`` bytes as ``"1.5 GiB"``, ``"200 MiB"`` (3 digits); ``up``: rounded up, so that a
+    size quoted as enough is (a need of 344.4 MiB is "345 MiB", not "344 MiB")."""
     for unit, size in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
         if n >= size:
-            return f"{n / size:.3g} {unit}"
-    return f"{int(n)} B"
+            value = n / size
+            if up:
+                step = 10.0 ** (math.floor(math.log10(value)) - 2)
+                value = math.ceil(round(value / step, 9)) * step
+            return f"{value:.3g} {unit}" if value < 999.5 else f"{value:.0f} {unit}"
+    return f"{math.ceil(n) if up else int(n)} B"
 
 
 def memory(parameter: str, value) -> int:

@@ -134,6 +134,7 @@ API_TO_OPTION = {
     "low": "sweep",
     "high": "sweep",
     "n": "sweep",
+    "workers": "max_memory",  # the command runs a block per core: its limit is the knob
 }
 #: Exit code of an error that is not the user's: a bug, reported in one line.
 INTERNAL_ERROR = 1
@@ -537,7 +538,8 @@ def sobol(
     check_power_of_two(samples, "samples")  # before reading the study
     limit = arguments.memory("max_memory", max_memory)
     s = load(study, calibration)
-    check_sobol(s, samples, groups, second_order, parse_point(point), limit)  # before a cluster
+    blocks = 1 if backend == "dask" else (os.cpu_count() or 1)  # at once, as the run will
+    check_sobol(s, samples, groups, second_order, parse_point(point), limit, blocks)
     with _Backend(backend, scheduler) as where:
         result = run(
             s, samples, seed, groups, second_order, parse_point(point), backend=where,

@@ -15,6 +15,7 @@ the size of the runs of points changes no bit.
 
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -146,18 +147,13 @@ def points_per_block(
         not with one block at a time.
     """
     limit = arguments.memory("max_memory", max_memory)
-    calibrated = calibration.is_calibrated(study.calibration)
     m = len(study.field_mm)
-    base = BASE_BYTES + (target_bytes(study) if calibrated else 0)
     what = "a Monte Carlo run"
-    if calibrated and study.calibration.n_parameters:
+    if calibration.is_calibrated(study.calibration) and study.calibration.n_parameters:
         what = f"a calibrated Monte Carlo run (target of {len(study.calibration.target_mm)} points)"
 
     def fit(blocks):
-        kept = KEPT_BYTES["per_block"] * (2 * blocks + 1) + KEPT_BYTES["fixed"]
-        kept += _correction_bytes(study) if calibrated else 0
-        work = WORK_BYTES["calibrated" if calibrated else "raw"] * machines * blocks
-        return block_points(m, limit, work, kept, base, what)
+        return block_points(m, limit, *_run_bytes(study, blocks, machines), what)
 
     try:
         return fit(concurrent)
@@ -170,9 +166,28 @@ def points_per_block(
             raise exc from None
         raise ParameterError(  # one block at a time would fit: the workers are the cause
             "workers",
-            f"{concurrent} workers computing a block each: {exc.detail}; use fewer workers "
-            "or a larger max_memory",
+            f"{concurrent} blocks at once (a block per worker): {exc.detail}; use fewer "
+            "workers or a larger memory limit",
         ) from None
+
+
+def _run_bytes(study: Study, blocks: int, machines: int) -> tuple[float, float, float]:
+    """Bytes per point of a run (its working memory), kept per point for the whole
+    computation, and before any point: :func:`~tolalloc.analysis.streaming.block_points`'
+    ``work, kept, base`` for ``blocks`` blocks of ``machines`` at once."""
+    calibrated = calibration.is_calibrated(study.calibration)
+    kept = KEPT_BYTES["per_block"] * (2 * blocks + 1) + KEPT_BYTES["fixed"]
+    kept += _correction_bytes(study) if calibrated else 0
+    work = WORK_BYTES["calibrated" if calibrated else "raw"] * machines * blocks
+    base = BASE_BYTES + (target_bytes(study) if calibrated else 0)
+    return work, kept, base
+
+
+def memory_for(study: Study, points: int, blocks: int = 1, machines: int = BLOCK_SIZE) -> int:
+    """The least ``max_memory`` (bytes) for runs of ``points`` field points at once: what a
+    message that refuses a limit gives as enough (:func:`points_per_block` then allows them)."""
+    work, kept, base = _run_bytes(study, blocks, machines)
+    return int(math.ceil(base + len(study.field_mm) * kept + points * work))
 
 
 def _correction_bytes(study) -> int:

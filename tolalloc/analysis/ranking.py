@@ -24,6 +24,7 @@ from tolalloc.analysis.backends import LocalBackend, check_backend
 from tolalloc.analysis.montecarlo import (
     BLOCK_SIZE,
     concurrent_blocks,
+    memory_for,
     pixel_errors,
     points_per_block,
 )
@@ -179,7 +180,9 @@ def _raw_outputs(study: Study, machines, points: int | None) -> np.ndarray:
     return out
 
 
-def check_size(study: Study, evaluations: int, max_memory: int | str | None = None) -> int:
+def check_size(
+    study: Study, evaluations: int, max_memory: int | str | None = None, concurrent: int = 1
+) -> int:
     """Field points per run of a ranking, or a ParameterError if it cannot be done.
 
     Refused, before any model run: more than :data:`MAX_EVALUATIONS` machine-points
@@ -193,6 +196,8 @@ def check_size(study: Study, evaluations: int, max_memory: int | str | None = No
         Machines the ranking runs.
     max_memory : int or str, optional
         Bytes or a size such as ``"2G"``.
+    concurrent : int
+        Blocks computed at once.
 
     Returns
     -------
@@ -207,15 +212,16 @@ def check_size(study: Study, evaluations: int, max_memory: int | str | None = No
             f"evaluations, more than the {MAX_EVALUATIONS:.0e} a ranking may take; use fewer "
             "samples, a coarser [field] or --point",
         )
-    points = points_per_block(study, max_memory)
-    if calibration.is_calibrated(study.calibration) and points < m:
-        need = 6 * 8 * BLOCK_SIZE * m
+    limit = arguments.memory("max_memory", max_memory)
+    need = memory_for(study, m, concurrent)  # a calibrated residual is fitted over the field
+    if calibration.is_calibrated(study.calibration) and limit < need:
         raise ParameterError(
             "max_memory",
-            f"ranking a calibrated study over {m} field points needs about {format_bytes(need)} "
-            f"a block, more than the limit allows; use a coarser [field] or --point",
+            f"ranking a calibrated study over {m} field points needs at least "
+            f"{format_bytes(need, up=True)}, more than the limit of {format_bytes(limit)}; "
+            "use a coarser [field] or --point",
         )
-    return points
+    return points_per_block(study, limit, concurrent)
 
 
 def check_sobol(
@@ -225,18 +231,22 @@ def check_sobol(
     second_order: bool = False,
     point: tuple[float, float] | None = None,
     max_memory: int | str | None = None,
+    concurrent: int = 1,
 ) -> None:
     """Refuse, before any model run, a ranking too long or too large (:func:`check_size`).
 
     The arguments are :func:`sobol`'s; a raw study ranked at one ``point`` is
-    never refused (one point a machine).
+    never refused (one point a machine). ``concurrent``: blocks the run computes at
+    once (:func:`~tolalloc.analysis.montecarlo.concurrent_blocks` of its backend), so
+    that a limit this check passes is one the run keeps.
     """
     if point is not None and not calibration.is_calibrated(study.calibration):
         return
     space = space_for(study)
     names = space.groups if groups == "source" else joint_groups(study, space)
     g = len(_unique(names))
-    check_size(study, samples * ((2 * g + 2) if second_order else (g + 2)), max_memory)
+    evaluations = samples * ((2 * g + 2) if second_order else (g + 2))
+    check_size(study, evaluations, max_memory, concurrent)
 
 
 def _calibrated_outputs(study: Study, machines) -> tuple[np.ndarray, np.ndarray]:
@@ -357,8 +367,9 @@ def sobol(
         _nearest_point(study, point)
         point = tuple(float(v) for v in np.asarray(point, dtype=float))
     group_names = space.groups if groups == "source" else joint_groups(study, space)
-    check_sobol(study, samples, groups, second_order, point, max_memory)
-    points = points_per_block(study, max_memory, concurrent_blocks(backend))
+    concurrent = concurrent_blocks(backend)
+    check_sobol(study, samples, groups, second_order, point, max_memory, concurrent)
+    points = points_per_block(study, max_memory, concurrent)
     t = time.perf_counter()
     model = study_model(study, point, backend, points)
     indices, timing = sobol_indices(space.names, group_names, model, samples, seed, second_order)

@@ -111,7 +111,7 @@ def block_points(m: int, limit: int, work: float, kept: float, base: float, what
         need = base + m * kept + smallest * work
         raise ParameterError(
             "max_memory",
-            f"{what} over {m} field points needs at least {format_bytes(need)}, "
+            f"{what} over {m} field points needs at least {format_bytes(need, up=True)}, "
             f"more than the limit of {format_bytes(limit)}",
         )
     return int(min(m, free // work))
