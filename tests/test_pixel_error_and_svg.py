@@ -82,3 +82,30 @@ def _sweep():
 
     budget = np.linspace(1.0, 4.0, 6)
     return pd.DataFrame({"budget_px": budget, "cost": 100.0 / budget, "status": "optimal"})
+
+
+def test_the_distortion_maps_titles_and_keys_do_not_overlap(paper):
+    """The two maps' titles ran into each other and into the arrows' key above the axes."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.quiver import QuiverKey
+
+    import tolalloc
+
+    fig = tolalloc.simulate(paper, 256, seed=1).plot()
+    FigureCanvasAgg(fig).draw()
+    renderer = fig.canvas.get_renderer()
+
+    def title_of(ax):  # centred or left
+        return ax.title if ax.get_title() else ax._left_title
+
+    maps = [ax for ax in fig.axes if title_of(ax).get_text().startswith("distortion field")]
+    assert len(maps) == 2
+    boxes = []
+    for ax in maps:
+        title = title_of(ax)
+        keys = [c for c in ax.get_children() if isinstance(c, QuiverKey)]
+        assert keys, "the arrows' key is gone"
+        boxes.append((title.get_window_extent(renderer), keys[0].text.get_window_extent(renderer)))
+    for title, key in boxes:
+        assert not title.overlaps(key)
+    assert not boxes[0][0].overlaps(boxes[1][0]) and not boxes[0][1].overlaps(boxes[1][0])

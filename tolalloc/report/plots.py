@@ -85,12 +85,14 @@ def _field_map(fig, ax, result, i, d):
             alpha=0.9,
         )
         ref = _round_reference(np.abs(mean).max())
-        ax.quiverkey(arrows, 0.80, 1.04, ref, f"mean {ref:g} px", labelpos="E", color="k")
+        # the key right of the title's line: above the axes it ran into the title
+        ax.quiverkey(arrows, 1.0, 1.015, ref, f"{ref:g} px", labelpos="E", color="k",
+                     coordinates="axes", fontproperties={"size": 8})  # fmt: skip
     fig.colorbar(sc, ax=ax, label=f"std of {d} error [px]", shrink=0.85, aspect=25)
     ax.set_xlabel("object x [mm]")
     ax.set_ylabel("object y [mm]")
     ax.set_aspect("equal")
-    ax.set_title(f"distortion field, {d}: spread (colour), mean (arrows)")
+    ax.set_title(f"distortion field, {d}\nspread (colour), mean (arrows)", fontsize=10, loc="left")
 
 
 def plot_sobol(result, top=12) -> Figure:
