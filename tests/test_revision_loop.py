@@ -260,3 +260,21 @@ def test_the_name_is_chosen_before_the_allocation_runs(cli, tmp_path, monkeypatc
     r = cli("allocate", PAPER, "--budget-x", "1.5", "--out", taken)
     assert r.exit_code == 2 and "--out" in r.stderr and "never overwritten" in r.stderr
     assert taken.read_text() == "anything"
+
+
+def test_the_report_of_a_revision_shows_its_recorded_status(loop, cli):
+    """A revision written from an unverified allocation said nothing of it in its review."""
+    import re
+
+    b = loop["B"]
+    record = tomllib.loads(b.read_text())["revision"]
+    d, _, _ = review(cli, b)
+    html = Path(d["report"]).read_text()
+    said = re.search(r'id="recorded-status">(.*?)</p>', html, re.S)[1]
+    assert ("verified its bands" in said) == (record["status"] == "verified")
+    text = b.read_text().replace(f'status = "{record["status"]}"', 'status = "unverified"')
+    b.write_text(text)
+    d, _, _ = review(cli, b)
+    said = re.search(r'id="recorded-status">(.*?)</p>', Path(d["report"]).read_text(), re.S)[1]
+    lo, hi = (f"{100 * v:.2f} %" for v in record["verdict_ci"])
+    assert "<b>unverified</b>" in said and f"interval {lo} to {hi}" in said
