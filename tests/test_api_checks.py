@@ -29,7 +29,6 @@ def study(paper):
     "half_widths, words",
     [
         ({"delta12x": -3}, "positive number of um for delta12x, got -3"),
-        ({"delta12x": 0}, "got 0"),
         ({"delta12x": np.nan}, "got nan"),
         ({"delta12x": np.inf}, "got inf"),
         ({"delta12x": True}, "got True"),
@@ -43,6 +42,12 @@ def study(paper):
 def test_bands_and_their_cost_are_checked(study, half_widths, words):
     for fn in (study.with_bands, study.cost):
         assert words in raises_parameter("half_widths", fn, half_widths)
+
+
+def test_a_band_of_zero_holds_a_source_but_has_no_price(study):
+    t = study.with_bands({"delta12x": 0}).tolerances["delta12x"]
+    assert (t.lower, t.upper) == (0.0, 0.0)
+    assert "got 0" in raises_parameter("half_widths", study.cost, {"delta12x": 0})
 
 
 def test_a_band_for_a_source_without_one_is_refused(with_tolerances):

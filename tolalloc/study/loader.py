@@ -259,8 +259,9 @@ class Study:
             raise ParameterError(parameter, unknown_source(name, self.sources))
         return name
 
-    def _half_widths(self, half_widths) -> dict:
-        """``half_widths`` checked: a dict of banded sources to finite half-widths > 0."""
+    def _half_widths(self, half_widths, zero: bool = False) -> dict:
+        """``half_widths`` checked: a dict of banded sources to finite half-widths > 0
+        (or >= 0 with ``zero``: a band of zero holds the source at its centre)."""
         if not isinstance(half_widths, dict):
             raise ParameterError(
                 "half_widths",
@@ -272,7 +273,8 @@ class Study:
                 what = "has no band" if tol is None else "is a fixed value, not a band"
                 raise ParameterError("half_widths", f"{name} {what} in this study")
             unit = f" of {self.drawing_units(name)} for {name}"
-            arguments.positive_number("half_widths", t, unit)
+            if not (zero and not isinstance(t, bool) and t == 0):
+                arguments.positive_number("half_widths", t, unit)
         return half_widths
 
     def cost_of(self, name: str) -> CostModel:
@@ -328,8 +330,8 @@ class Study:
         Parameters
         ----------
         half_widths : dict of str to float
-            Source name to half-width, drawing units (> 0); a source's centre, shift,
-            distribution and bounds are kept.
+            Source name to half-width, drawing units (>= 0: zero holds the source at its
+            centre); a source's centre, shift, distribution and bounds are kept.
 
         Returns
         -------
@@ -339,10 +341,10 @@ class Study:
         ------
         ParameterError
             A name that is not a banded source, or a half-width that is not a finite
-            number > 0.
+            number >= 0.
         """
         tolerances = dict(self.tolerances)
-        for name, t in self._half_widths(half_widths).items():
+        for name, t in self._half_widths(half_widths, zero=True).items():
             tol = tolerances[name]
             centre = 0.5 * (tol.lower + tol.upper)
             tolerances[name] = replace(tol, lower=centre - t, upper=centre + t)
