@@ -36,7 +36,7 @@ def study(paper):
         ({"eps15y": -1.0}, "of arcsec for eps15y"),
         ({"nope": 5}, "unknown source 'nope'"),
         ({3: 5}, "expected a source name, got 3"),
-        ([("delta12x", 5)], "expected a dict"),
+        ([("delta12x", 5)], "expected a dict of source name to half-width, got list"),
     ],
 )
 def test_bands_and_their_cost_are_checked(study, half_widths, words):

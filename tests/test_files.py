@@ -142,6 +142,17 @@ def test_only_an_earlier_report_is_replaced(tmp_path):
     assert old.read_text() == "<html>new</html>"
 
 
+def test_a_report_is_known_by_its_first_bytes_and_the_probe_leaves_nothing(tmp_path):
+    late = tmp_path / "late.html"
+    late.write_bytes(b"x" * files._HEAD_BYTES + files.REPORT_MARKS[0])  # the mark too late
+    assert not files.replaceable(late, files.REPORT_MARKS)
+    assert files.replaceable(late, ())
+    folder = tmp_path / "out"
+    folder.mkdir()
+    files.check_output_path(folder / "r.html", True, "output")
+    assert list(folder.iterdir()) == []  # the probe's file is gone
+
+
 def test_a_folder_that_refuses_files_is_found_before_the_run():
     if not Path("/proc/self").exists():
         pytest.skip("needs Linux's /proc, where no file can be created, even by root")

@@ -194,6 +194,18 @@ def test_diff_sees_a_rail_profiles_own_parameters(with_tolerances, tmp_path):
     assert (df.loc[["delta23sx", "delta23sy", "eps23sy"], "change"] == "changed").all()
     assert df.loc["eps23sz", "change"] == "same"
     assert (diff(a, a).change == "same").all()
+    # a table is compared by its values to rounding, in the new study's unit
+    (tmp_path / "t4.csv").write_text(rows.format(mid=2.000000002))  # 1e-9 apart: a change
+    near = with_tolerances(entries.format(p=10, d=3, t="t4.csv", u="t1.csv"), "n.toml")
+    assert diff(a, near).set_index("name").loc["eps23sy", "change"] == "changed"
+    (tmp_path / "deg.csv").write_text(rows.format(mid=2.0 / 3600).replace(",1\n", f",{1 / 3600}\n"))
+    in_deg = with_tolerances(
+        entries.format(p=10, d=3, t="deg.csv", u="t1.csv").replace("band = 1 ", "band = 0.0002 "),
+        "deg.toml",
+        replace=[('angular = "arcsec"', 'angular = "deg"')],
+    )
+    row = diff(a, in_deg).set_index("name").loc["eps23sy"]
+    assert "table" not in row.details, row.details  # the same table, drawn in degrees
 
 
 def test_diff_names_a_moved_drawing_and_not_a_cost_redrawn_in_other_units(with_tolerances):

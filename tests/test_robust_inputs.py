@@ -152,3 +152,64 @@ tolalloc_version = "0.1.0"
 """
     study = tolalloc.load_study(write_study(paper_text + record))
     assert study.record["status"] == "unverified" and study.record["budget_y_px"] == float("inf")
+
+
+@pytest.mark.parametrize(
+    "n, up, text",
+    [
+        (100, False, "100 B"),
+        (100.2, True, "101 B"),
+        (2**10, False, "1 KiB"),
+        (1.5 * 2**20, False, "1.5 MiB"),
+        (344 * 2**20, True, "344 MiB"),  # exact: not rounded up a step
+        (344.4 * 2**20, False, "344 MiB"),
+        (344.4 * 2**20, True, "345 MiB"),
+        (12.41 * 2**20, True, "12.5 MiB"),
+        (999.6 * 2**20, False, "1000 MiB"),
+        (2**30, True, "1 GiB"),
+        (2.004 * 2**30, True, "2.01 GiB"),
+        (3 * 2**40, False, "3 TiB"),
+        (5 * 2**50, False, "5120 TiB"),
+    ],
+)
+def test_format_bytes(n, up, text):
+    """Sizes a message quotes, worked by hand; rounded up, the size quoted is enough."""
+    from tolalloc.arguments import format_bytes
+
+    assert format_bytes(n, up=up) == text
+    if not up:
+        assert format_bytes(n) == text
+
+
+@pytest.mark.parametrize(
+    "line, good",
+    [
+        ("yield_ci = [0.0, 1.0]", True),  # both ends may be reached
+        ("verdict_ci = [0.99, 0.99]", True),  # an interval of one value
+        ("yield_ci = [0.5, 1.5]", False),
+        ("yield_ci = [true, true]", False),
+        ("cost = true", False),
+        ("budget_x_px = true", False),
+        ("cost = 0.0", True),
+        ("verified_yield = 1.0", True),
+    ],
+)
+def test_a_revision_records_numbers_at_their_bounds(paper_text, write_study, line, good):
+    text = paper_text + f"\n[revision]\n{line}\n"
+    if good:
+        assert tolalloc.load_study(write_study(text))
+    else:
+        with pytest.raises(tolalloc.StudyError, match=line.split(" = ")[0]):
+            tolalloc.load_study(write_study(text))
+
+
+def test_removed_pct_of_columns_with_and_without_raw():
+    """100 (1 - cal / raw); 0 where neither has any (at rounding or below); NaN where only
+    the calibrated one has."""
+    import numpy as np
+
+    from tolalloc.analysis.calibration import ROUNDING_PX, removed_pct
+
+    got = removed_pct([2.0, 2.0, 0.0, 0.0, 0.0], [1.0, 3.0, 0.0, ROUNDING_PX, 1e-3])
+    np.testing.assert_array_equal(got[:4], [50.0, -50.0, 0.0, 0.0])
+    assert np.isnan(got[4])
