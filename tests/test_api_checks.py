@@ -51,6 +51,9 @@ def test_a_band_of_zero_holds_a_source_but_has_no_price(study):
 
 
 def test_a_band_for_a_source_without_one_is_refused(with_tolerances):
+    fixed = with_tolerances(TWO + "delta56y = { value = 2.0 }\n")
+    words = raises_parameter("half_widths", fixed.with_bands, {"delta56y": 5})
+    assert "delta56y is a fixed value, not a band" in words
     s = with_tolerances(TWO)
     for fn in (s.with_bands, s.cost):
         assert "delta12x has no band" in raises_parameter("half_widths", fn, {"delta12x": 5})

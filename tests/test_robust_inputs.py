@@ -72,8 +72,9 @@ def test_extreme_numbers_are_refused_at_load(paper_text, write_study, old, new, 
 def test_a_grid_at_the_limit_loads(paper_text, write_study):
     from tolalloc.study.reader import MAX_POINTS
 
-    text = paper_text.replace("nx = 12", f"nx = {MAX_POINTS // 11}")
-    assert len(tolalloc.load_study(write_study(text)).field_mm) == 11 * (MAX_POINTS // 11)
+    assert MAX_POINTS == 2000 * 2000
+    text = paper_text.replace("nx = 12", "nx = 2000").replace("ny = 11", "ny = 2000")
+    assert len(tolalloc.load_study(write_study(text)).field_mm) == MAX_POINTS
 
 
 def test_a_rail_table_beyond_any_band_is_refused(paper_text, write_study, tmp_path):

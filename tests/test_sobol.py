@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 import tolalloc
-from tolalloc.analysis.ranking import sobol, sobol_indices
+from tolalloc.analysis.ranking import CONSTANT_PX, sobol, sobol_indices
 
 ISHIGAMI = {"S1": [0.313905, 0.442411, 0.0], "ST": [0.557589, 0.442411, 0.243684]}
 
@@ -48,6 +48,7 @@ def test_rounding_noise_and_a_fixed_error_are_constant_too():
         "noise": lambda u: 1e-13 * rng.standard_normal(len(u)),
         "fixed": lambda u: np.full(len(u), 0.066) + 0.066 * 1e-16 * rng.standard_normal(len(u)),
         "tiny": lambda u: 2e-9 * u[:, 0],  # above the rounding: ranked
+        "edge": lambda u: np.where(u[:, 0] > 0.5, CONSTANT_PX, 0.0),  # at it: not
     }
     model = lambda u: ishigami(u) | {k: f(u) for k, f in outputs.items()}  # noqa: E731
     indices, _ = sobol_indices(["x1", "x2", "x3"], None, model, 2**10, seed=3)
