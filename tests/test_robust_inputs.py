@@ -159,6 +159,8 @@ tolalloc_version = "0.1.0"
     "n, up, text",
     [
         (100, False, "100 B"),
+        (100.7, False, "100 B"),  # whole bytes, rounded up only when asked
+        (999.5 * 2**20, False, "1000 MiB"),  # not "1e+03 MiB"
         (100.2, True, "101 B"),
         (2**10, False, "1 KiB"),
         (1.5 * 2**20, False, "1.5 MiB"),
