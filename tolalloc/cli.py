@@ -312,8 +312,8 @@ def sensitivity(
     for direction, part in df.groupby("direction", sort=False):
         shown = part.max_abs > 0
         if calibrated:  # and what a fit that couples the directions adds where there was none
-            added = [per_source.calibrated_max_px.get((n, direction), 0.0) > 0 for n in part.name]
-            shown |= np.array(added, dtype=bool)
+            pct = [per_source.removed_pct.get((n, direction), 0.0) for n in part.name]
+            shown |= np.isnan(np.array(pct, dtype=float))  # removed_pct's "added"
         part = part[shown].sort_values(["kind", "share_pct"], ascending=[False, False])
         t = Table(title=f"{s.name}: image {direction} sensitivities, max over the field")
         cols = ["source", "kind", "max |S|", "unit", "max |S| px", "px unit", "share %"]
@@ -532,13 +532,16 @@ def sobol(
 ):
     """Sobol indices (SALib): which error sources drive the image error over their bands."""
     from tolalloc import arguments
+    from tolalloc.analysis.backends import LocalBackend
+    from tolalloc.analysis.montecarlo import concurrent_blocks
     from tolalloc.analysis.ranking import check_power_of_two, check_sobol
     from tolalloc.analysis.ranking import sobol as run
 
     check_power_of_two(samples, "samples")  # before reading the study
     limit = arguments.memory("max_memory", max_memory)
     s = load(study, calibration)
-    blocks = 1 if backend == "dask" else (os.cpu_count() or 1)  # at once, as the run will
+    # blocks at once, as the run will take them (checked before a cluster is started)
+    blocks = 1 if backend == "dask" else concurrent_blocks(LocalBackend())
     check_sobol(s, samples, groups, second_order, parse_point(point), limit, blocks)
     with _Backend(backend, scheduler) as where:
         result = run(

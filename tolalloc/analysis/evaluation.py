@@ -30,10 +30,8 @@ from tolalloc.analysis.calibration import Correction, to_pixels
 from tolalloc.analysis.points import check_points
 from tolalloc.errors import ParameterError, StudyError
 from tolalloc.model.profiles import RailProfiles
-from tolalloc.study import units as u
 from tolalloc.study.csvio import check_columns, read_numeric_csv
-from tolalloc.study.loader import LARGEST
-from tolalloc.study.units import source_kind
+from tolalloc.study.loader import largest
 
 if TYPE_CHECKING:
     from tolalloc.study.loader import Study
@@ -253,19 +251,13 @@ def _error_values(study, errors) -> np.ndarray:
 
 
 def _check_magnitudes(study, values) -> None:
-    """Errors within a study's :data:`~tolalloc.study.loader.LARGEST` band (1 m, 45 deg):
+    """Errors within a study's :func:`~tolalloc.study.loader.largest` band (1 m, 45 deg):
     beyond them the exact model's numbers overflow into NaN."""
     worst = np.abs(values).max(axis=0) if len(values) else np.zeros(len(study.sources))
     for i, name in enumerate(study.sources):
-        kind = source_kind(name)
-        limit, unit = LARGEST[kind]
-        most = limit * u.factor(unit, kind) / u.factor(study.units[kind], kind)
+        most, words = largest(study, name)
         if worst[i] > most:
-            raise ParameterError(
-                "errors",
-                f"{name}: expected at most {most:g} {study.units[kind]} ({limit:g} {unit}), "
-                f"got {worst[i]:g}",
-            )
+            raise ParameterError("errors", f"{name}: expected at most {words}, got {worst[i]:g}")
 
 
 def read_errors(study, path) -> pd.DataFrame:

@@ -41,15 +41,22 @@ def check_points(
     Raises
     ------
     ParameterError or StudyError
-        A point nearer than the focal length to the camera, or scanned at a
-        rail position outside the rail's travel.
+        A coordinate beyond +-1e6 mm, a point nearer than the focal length to the
+        camera, or one scanned at a rail position outside the rail's travel.
     """
     P = arguments.points(parameter, points)
+    message = _problem(study, P)
+    if message is None:
+        return P
+    if path is not None:
+        raise StudyError(message, path)
+    raise ParameterError(parameter, message)
+
+
+def _problem(study: Study, P: np.ndarray) -> str | None:
+    """What is wrong with points ``P`` (m, 2), or None."""
     if np.abs(P).max() > MAX_COORD_MM:  # their images overflow
-        message = f"expected coordinates within +-{MAX_COORD_MM:g} mm, got {np.abs(P).max():g}"
-        if path is not None:
-            raise StudyError(message, path)
-        raise ParameterError(parameter, message)
+        return f"expected coordinates within +-{MAX_COORD_MM:g} mm, got {np.abs(P).max():g}"
     q, _, z_c = study.model.camera_points(np.zeros((1, len(study.sources))), P)
     f = study.camera.focal_length_mm
     rail = study.chain.rail_joint
@@ -63,8 +70,4 @@ def check_points(
             f"point {i + 1} ({P[i, 0]:g}, {P[i, 1]:g}) mm is scanned at rail position "
             f"{q[0, i]:g} mm, outside the travel [{lo:g}, {hi:g}] of {rail.name}"
         )
-    if message is None:
-        return P
-    if path is not None:
-        raise StudyError(message, path)
-    raise ParameterError(parameter, message)
+    return message

@@ -213,8 +213,9 @@ def check_size(
             "samples, a coarser [field] or --point",
         )
     limit = arguments.memory("max_memory", max_memory)
-    need = memory_for(study, m, concurrent)  # a calibrated residual is fitted over the field
-    if calibration.is_calibrated(study.calibration) and limit < need:
+    calibrated = calibration.is_calibrated(study.calibration)
+    need = memory_for(study, m, concurrent) if calibrated else 0  # its fit takes the field
+    if limit < need:
         raise ParameterError(
             "max_memory",
             f"ranking a calibrated study over {m} field points needs at least "

@@ -755,13 +755,20 @@ def _check_source_names(r: Reader, chain):
 LARGEST = {"linear": (1000.0, "mm"), "angular": (45.0, "deg")}
 
 
+def largest(study: Study, name: str) -> tuple[float, str]:
+    """The largest error a source may have, in the study's drawing unit, and the words
+    that say so (``"1e+06 um (1000 mm)"``): :data:`LARGEST` in that unit."""
+    kind = source_kind(name)
+    limit, unit = LARGEST[kind]
+    drawing = study.units[kind]
+    most = limit * u.factor(unit, kind) / u.factor(drawing, kind)
+    return most, f"{most:g} {drawing} ({limit:g} {unit})"
+
+
 def _check_magnitudes(r: Reader, study: Study):
-    """Every band, fixed value and allocation bound within :data:`LARGEST`."""
+    """Every band, fixed value, allocation bound and rail table within :data:`LARGEST`."""
     for name, tol in study.tolerances.items():
-        kind = source_kind(name)
-        limit, unit = LARGEST[kind]
-        drawing = study.units[kind]
-        most = limit * u.factor(unit, kind) / u.factor(drawing, kind)
+        most, words = largest(study, name)
         fixed = tol.value is not None  # a fixed error is its own band
         extent = abs(tol.value) if fixed else max(abs(tol.lower), abs(tol.upper))
         table = 0.0 if tol.table is None else float(np.abs(tol.table[:, 1]).max())
@@ -770,7 +777,7 @@ def _check_magnitudes(r: Reader, study: Study):
             if value > most:
                 r.fail(
                     f"[tolerances] {name}.{key}",
-                    f"expected at most {most:g} {drawing} ({limit:g} {unit}), got {value:g}",
+                    f"expected at most {words}, got {value:g}",
                 )
 
 
