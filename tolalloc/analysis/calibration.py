@@ -36,6 +36,7 @@ import numpy as np
 from numpy.polynomial import legendre
 
 from tolalloc.analysis.moments import frozen_distribution, mean_and_std
+from tolalloc.analysis.products import by_rows
 from tolalloc.analysis.sampling import InputSpace
 from tolalloc.model.profiles import RailProfiles
 from tolalloc.study.calibration import COUPLED, Calibration, normalisation, stacked_design
@@ -196,10 +197,10 @@ class Correction:
         """
         n, mt = e_target.shape[1:]
         stacked = np.moveaxis(e_target, 0, 1).reshape(n, 2 * mt)
-        theta = stacked @ self.solve.T  # one least-squares fit per machine, all at once
+        theta = by_rows(stacked, self.solve.T)  # one least-squares fit per machine, all at once
         if fit_noise is not None:
             theta = theta + fit_noise
-        correction = (theta @ self.apply.T).reshape(n, 2, -1)
+        correction = by_rows(theta, self.apply.T).reshape(n, 2, -1)
         return e_judged - np.moveaxis(correction, 1, 0)
 
     def project(self, J_target, J_judged) -> np.ndarray:

@@ -36,6 +36,7 @@ from tolalloc import arguments
 from tolalloc.analysis.backends import LocalBackend
 from tolalloc.analysis.moments import rail_table_shift_px, source_bands
 from tolalloc.analysis.montecarlo import block_rng, block_sizes, pixel_errors
+from tolalloc.analysis.products import by_rows
 from tolalloc.analysis.sampling import space_for
 from tolalloc.analysis.sensitivity import jacobian_px
 
@@ -57,7 +58,7 @@ class Proposal:
     def log_ratio(self, z: np.ndarray) -> np.ndarray:
         """``log(phi(z) / q(z))`` for samples ``z`` of shape (n, D)."""
         half = 0.5 * np.sum(self.shifts**2, axis=1)
-        return -logsumexp(z @ self.shifts.T - half, b=self.weights, axis=1)
+        return -logsumexp(by_rows(z, self.shifts.T) - half, b=self.weights, axis=1)
 
 
 def proposal(study, components: int | None = COMPONENTS, defensive: float = DEFENSIVE) -> Proposal:

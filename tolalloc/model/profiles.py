@@ -35,7 +35,7 @@ class RailProfiles:
         """Legendre ``coefficients`` (deg + 1, n) over the travel mapped to [-1, 1]."""
         # Power series evaluate 3x faster than Legendre (Clenshaw) series here.
         self.parts.append(
-            ("poly", component, (_legendre_to_power(len(coefficients)) @ coefficients,))
+            ("poly", component, (legendre_to_power(coefficients),))
         )
 
     def add_periodic(self, component: int, amplitude, phase, period_mm: float):
@@ -217,7 +217,7 @@ def scaled_legendre(shape_coefficients, amplitude, centre):
     """
     deg, n = shape_coefficients.shape
     C = np.vstack([np.zeros((1, n)), shape_coefficients])
-    bottom, top = power_series_range(_legendre_to_power(deg + 1) @ C)
+    bottom, top = power_series_range(legendre_to_power(C))
     span = np.where(top > bottom, top - bottom, 1.0)
     gain = 2.0 * amplitude / span
     C = C * gain
@@ -289,6 +289,21 @@ def _quadratic_roots(d):
     with np.errstate(divide="ignore", invalid="ignore"):
         roots = np.column_stack([q / d2, d0 / q])
     return np.clip(np.where(np.isfinite(roots), roots, -1.0), -1.0, 1.0)
+
+
+def legendre_to_power(C) -> np.ndarray:
+    """Power-series coefficients (k, n) of Legendre series ``C`` (k, n), column by column.
+
+    Summed term by term in a fixed order, not as a matrix product: BLAS takes a
+    one-column product by another routine (gemv), whose sums run in another order,
+    so that a machine's coefficients, and every number after them, depended on how
+    many machines shared its batch.
+    """
+    M = _legendre_to_power(len(C))
+    out = np.zeros(np.shape(C))
+    for j in range(len(C)):
+        out += M[:, j, None] * C[j]
+    return out
 
 
 @cache
