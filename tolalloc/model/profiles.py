@@ -34,9 +34,7 @@ class RailProfiles:
     def add_polynomial(self, component: int, coefficients):
         """Legendre ``coefficients`` (deg + 1, n) over the travel mapped to [-1, 1]."""
         # Power series evaluate 3x faster than Legendre (Clenshaw) series here.
-        self.parts.append(
-            ("poly", component, (legendre_to_power(coefficients),))
-        )
+        self.parts.append(("poly", component, (legendre_to_power(coefficients),)))
 
     def add_periodic(self, component: int, amplitude, phase, period_mm: float):
         self.parts.append(("periodic", component, (amplitude, phase, 2.0 * np.pi / period_mm)))
