@@ -403,7 +403,7 @@ def test_every_helper_the_kernels_call_sets_what_numba_would_hand_down():
 
     from tolalloc.model import kernels
 
-    entries = {"image_error", "profile_image_error"}  # called from Python only
+    entries = {"image_error", "profile_image_error", "series_and_curvature"}  # from Python
     helpers = {
         name: obj.targetoptions
         for name, obj in vars(kernels).items()

@@ -8,6 +8,7 @@ import pytest
 from numpy.polynomial import Legendre, Polynomial, chebyshev, legendre
 
 from tolalloc import load_study
+from tolalloc.model.kernels import series_and_curvature
 from tolalloc.model.profiles import power_series_range, scaled_legendre
 from tolalloc.model.resolution import periodic_resolution_warnings, phase_gap
 
@@ -255,14 +256,15 @@ def test_packed_series_are_the_sum_of_the_parts_and_constants():
     rail.add_constant(1, rng.normal(size=n))
     extra = rng.normal(size=(n, 6))
     packed = rail.packed(extra)
+    poly = series_and_curvature(packed)[0]
     assert list(packed.poly_degree) == [-1, 3, -1, -1, 6, -1]
     q = rng.uniform(lo, hi, (n, 9))
     s = packed.s_scale * q + packed.s_offset
     values = rail(q, extra)
     for k in (1, 4):
-        merged = np.stack([np.polyval(packed.poly[i, k, ::-1], s[i]) for i in range(n)])
+        merged = np.stack([np.polyval(poly[i, k, ::-1], s[i]) for i in range(n)])
         np.testing.assert_allclose(merged, values[k], rtol=1e-12, atol=1e-12)
-    np.testing.assert_array_equal(packed.poly[:, [0, 2, 3, 5]], 0.0)
+    np.testing.assert_array_equal(poly[:, [0, 2, 3, 5]], 0.0)
     assert np.all(rail.packed().poly_degree == packed.poly_degree)
 
 

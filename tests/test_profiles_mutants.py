@@ -10,6 +10,7 @@ import pytest
 from numpy.polynomial import Legendre, Polynomial, legendre
 
 from tolalloc.model.kernel_inputs import S_MARGIN, SERIES_BOUND
+from tolalloc.model.kernels import series_and_curvature
 from tolalloc.model.profiles import RailProfiles, power_series_range, scaled_legendre
 
 LO, HI = -40.0, 160.0
@@ -47,14 +48,14 @@ def test_packed_layout_is_the_documented_contract():
     np.testing.assert_array_equal(p.wavenumber, [0.0, 2.0 * np.pi / 8.0, 0.0, 0.0, 0.0])
     np.testing.assert_array_equal(p.table_x, [LO, 0.0, HI, LO, HI])
     np.testing.assert_array_equal(p.table_y, [1.0, 2.0, 3.0, -1.0, 4.0])
-    assert p.coef.shape == (n, 8) and p.coef.flags.c_contiguous
+    assert p.coef.shape == (8, n) and p.coef.flags.c_contiguous
     power1 = np.array([legendre.leg2poly(C1[:, i]) for i in range(n)])
     power4 = np.array([legendre.leg2poly(C4[:, i]) for i in range(n)])
-    np.testing.assert_allclose(p.coef[:, :4], power1, rtol=1e-13, atol=1e-15)
-    np.testing.assert_array_equal(p.coef[:, 4], amplitude)
-    np.testing.assert_array_equal(p.coef[:, 5], phase)
-    np.testing.assert_allclose(p.coef[:, 6:], power4, rtol=1e-13, atol=1e-15)
-    assert p.poly.shape == (n, 6, 4)  # D = the highest degree, 3
+    np.testing.assert_allclose(p.coef[:4].T, power1, rtol=1e-13, atol=1e-15)
+    np.testing.assert_array_equal(p.coef[4], amplitude)
+    np.testing.assert_array_equal(p.coef[5], phase)
+    np.testing.assert_allclose(p.coef[6:].T, power4, rtol=1e-13, atol=1e-15)
+    assert series_and_curvature(p)[0].shape == (n, 6, 4)  # D = the highest degree, 3
     assert (p.s_scale, p.s_offset) == (SA, -(LO + HI) / (HI - LO))
 
 
@@ -63,11 +64,12 @@ def test_rail_of_constants_packs_empty_parts():
     rail = RailProfiles(n, (LO, HI))
     rail.add_constant(3, np.full(n, -2.0))
     p = rail.packed()
-    assert p.coef.shape == (n, 0) and p.table_x.shape == (0,) and p.table_y.shape == (0,)
-    assert p.kinds.shape == (0,) and p.poly.shape == (n, 6, 1)
+    assert p.coef.shape == (0, n) and p.table_x.shape == (0,) and p.table_y.shape == (0,)
+    poly, curvature = series_and_curvature(p)
+    assert p.kinds.shape == (0,) and poly.shape == (n, 6, 1)
     assert list(p.poly_degree) == [-1] * 6
-    np.testing.assert_array_equal(p.poly, 0.0)
-    np.testing.assert_array_equal(p.curvature, 0.0)  # nothing varies along the rail
+    np.testing.assert_array_equal(poly, 0.0)
+    np.testing.assert_array_equal(curvature, 0.0)  # nothing varies along the rail
     values = rail(np.zeros((n, 2)))
     assert len(values) == 6
 
@@ -80,12 +82,13 @@ def test_degree_zero_series_adds_its_constant_once():
     rail.add_constant(2, np.array([1.0, -1.0]))
     rail.add_periodic(3, np.full(n, 1e-3), np.zeros(n), 10.0)  # a > 0: d0 counts
     p = rail.packed()
+    poly, curvature = series_and_curvature(p)
     assert list(p.poly_degree) == [-1, -1, 0, -1, -1, -1]
-    np.testing.assert_array_equal(p.poly[:, 2, 0], [1.5, -1.25])
+    np.testing.assert_array_equal(poly[:, 2, 0], [1.5, -1.25])
     k = 2.0 * np.pi / 10.0
     a = 1e-3 * k * k + (1e-3 * k) ** 2
-    np.testing.assert_allclose(p.curvature[:, 0], a, rtol=1e-14)
-    np.testing.assert_allclose(p.curvature[:, 1], [1.5 * a + 2e-3 * k, 1.25 * a + 2e-3 * k])
+    np.testing.assert_allclose(curvature[:, 0], a, rtol=1e-14)
+    np.testing.assert_allclose(curvature[:, 1], [1.5 * a + 2e-3 * k, 1.25 * a + 2e-3 * k])
 
 
 @pytest.mark.parametrize("sign", [1.0, -1.0], ids=["same_sign", "alternating"])
@@ -121,7 +124,7 @@ def test_curvature_is_the_supremum_of_each_derivative(sign):
     e2 = grid_sup(P5, 2) + np.abs(A4) * k4**2
     a = e2 + e1 * e1
     b = d0 * a + 2.0 * e1 * (d1 + 1.0) + d2
-    curvature = rail.packed().curvature
+    curvature = series_and_curvature(rail.packed())[1]
     np.testing.assert_allclose(curvature[:, 0], a, rtol=1e-12)
     np.testing.assert_allclose(curvature[:, 1], b, rtol=1e-12)
 
@@ -134,7 +137,7 @@ def test_curvature_bounds_the_true_second_derivative_of_a_series():
     C = legendre_of(P)
     rail = RailProfiles(n, (LO, HI))
     rail.add_polynomial(0, C)
-    curvature = rail.packed().curvature
+    curvature = series_and_curvature(rail.packed())[1]
     np.testing.assert_array_equal(curvature[:, 0], 0.0)
     want = [abs(Legendre(C[:, i]).deriv(2)(RHO)) * SA**2 for i in range(n)]
     np.testing.assert_allclose(curvature[:, 1], want, rtol=1e-13)
@@ -146,7 +149,7 @@ def test_any_table_makes_the_curvature_infinite():
     rail.add_polynomial(1, np.ones((3, n)))
     rail.add_table(4, [LO, HI], [0.0, 1e-4])
     rail.add_periodic(0, np.ones(n), np.zeros(n), 5.0)
-    curvature = rail.packed().curvature
+    curvature = series_and_curvature(rail.packed())[1]
     assert curvature.shape == (n, 2) and np.all(np.isinf(curvature))
 
 

@@ -181,15 +181,13 @@ class ErrorModel:
     def _profile_kernel(self, errors, points, rail, x_ideal, y_ideal, out=None):
         from tolalloc.model import kernels
 
-        errors = np.array(errors, dtype=float, ndmin=2)  # a copy: the rail's columns are zeroed
+        errors = np.ascontiguousarray(np.atleast_2d(errors), dtype=float)
         if errors.ndim != 2 or errors.shape[1] != len(self.sources) or len(errors) != rail.n:
             raise ValueError(
                 f"errors must be ({rail.n}, {len(self.sources)}) for this rail and chain,"
                 f" got {errors.shape}"
             )
-        cols = self._rail_columns
-        packed = rail.packed(extra=errors[:, cols])
-        errors[:, cols] = 0.0  # the rail's errors travel separately, point by point
+        packed = rail.packed()  # the kernel adds the rail's static errors from errors
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
         n, m = errors.shape[0], len(imaging.px)
         out_x, out_y = (np.empty((n, m)), np.empty((n, m))) if out is None else out

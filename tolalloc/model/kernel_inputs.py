@@ -12,8 +12,9 @@ from typing import NamedTuple
 import numpy as np
 
 #: A crossing with ``|s| <= SERIES_BOUND`` (``s`` maps the travel onto [-1, 1]) may stop
-#: by the curvature bound of :attr:`PackedRail.curvature`, which holds over
-#: ``|s| <= SERIES_BOUND + S_MARGIN``; one beyond stops only on a step below tolerance.
+#: by the kernel's curvature bound (:func:`tolalloc.model.kernels.series_and_curvature`),
+#: which holds over ``|s| <= SERIES_BOUND + S_MARGIN``; one beyond stops only on a step
+#: below tolerance.
 SERIES_BOUND = 1.01
 S_MARGIN = 0.01
 
@@ -72,7 +73,8 @@ class PackedRail(NamedTuple):
     Attributes
     ----------
     constant : ndarray, shape (n, 6)
-        Per machine, the rail's errors constant along the travel (mm, rad).
+        Per machine, the profiles' constants (mm, rad); the kernel adds the rail
+        joint's own entries of each error vector to them.
     kinds : ndarray of int64, shape (P,)
         0 power series in ``s``, 1 ``amplitude sin(wavenumber q + phase)``, 2 table.
     components : ndarray of int64, shape (P,)
@@ -82,25 +84,18 @@ class PackedRail(NamedTuple):
         first; a periodic part's amplitude and phase; none for a table).
     wavenumber : ndarray, shape (P,)
         ``2 pi / period`` in rad/mm for periodic parts, 0 otherwise.
-    coef : ndarray, shape (n, C)
-        Per-machine coefficients of all parts.
+    coef : ndarray, shape (C, n)
+        Per-machine coefficients of all parts, a column per machine.
     table_x, table_y : ndarray, shape (T,)
         All tables' rail positions (mm) and values, concatenated.
     table_start, table_len : ndarray of int64, shape (P,)
         Each part's slice of ``table_x`` and ``table_y``.
     s_scale, s_offset : float
         ``s = s_scale q + s_offset`` maps the travel onto [-1, 1].
-    poly : ndarray, shape (n, 6, D + 1)
-        Per machine and component, the sum of its power series in ``s`` (constant
-        first) with the component's constant added; the kernel evaluates these, not
-        the series parts one by one.
     poly_degree : ndarray of int64, shape (6,)
-        Each component's degree in ``poly``, -1 where it has no series.
-    curvature : ndarray, shape (n, 2)
-        Per machine ``a, b`` (1/mm^2, 1/mm) with ``a size + b`` a bound on the
-        second derivative along the rail of a point's camera-side vector, ``size``
-        bounding the vector before the rail (mm); infinite with a table (see
-        :meth:`tolalloc.model.profiles.RailProfiles.packed`).
+        Each component's degree in its merged power series (the sum of its series
+        parts, see :func:`tolalloc.model.kernels.series_and_curvature`), -1 where it
+        has no series.
     """
 
     constant: np.ndarray
@@ -116,6 +111,4 @@ class PackedRail(NamedTuple):
     table_len: np.ndarray
     s_scale: float
     s_offset: float
-    poly: np.ndarray
     poly_degree: np.ndarray
-    curvature: np.ndarray

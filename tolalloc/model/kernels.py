@@ -24,7 +24,7 @@ from __future__ import annotations
 import numba as nb
 import numpy as np
 
-from tolalloc.model.kernel_inputs import SERIES_BOUND
+from tolalloc.model.kernel_inputs import S_MARGIN, SERIES_BOUND
 
 #: The options of every helper the kernels call, all of them set. numba hands a
 #: caller's ``fastmath`` and ``error_model`` on to a helper that leaves them unset,
@@ -108,10 +108,12 @@ def _identity(A):
 
 
 @nb.njit(**_HELPER)
-def _branch(e, offsets, start, stop, rail, pre, post, E, tmp):
+def _branch(e, offsets, start, stop, rail, pre, post, E, tmp, rail_errors):
     """``pre`` and ``post`` of a branch around the rail translation (see chain.py).
 
-    No allocation here: this runs once per machine and branch.
+    Without ``rail_errors`` the rail's own entries of ``e`` are not read (the
+    profile path applies them point by point). No allocation here: this runs once
+    per machine and branch.
     """
     _identity(pre)
     _identity(post)
@@ -124,7 +126,10 @@ def _branch(e, offsets, start, stop, rail, pre, post, E, tmp):
                     + pre[r, 1] * offsets[j, 1]
                     + pre[r, 2] * offsets[j, 2]
                 )
-            _joint(e[6 * j : 6 * j + 6], offsets[-1], post)  # the last row of offsets is zero
+            if rail_errors:
+                _joint(e[6 * j : 6 * j + 6], offsets[-1], post)  # the last row of offsets is zero
+            else:
+                _identity(post)  # what _joint gives for zeros, bit for bit, without 6 sines
             after = True
         else:
             _joint(e[6 * j : 6 * j + 6], offsets[j], E)
@@ -132,19 +137,20 @@ def _branch(e, offsets, start, stop, rail, pre, post, E, tmp):
 
 
 @nb.njit(**_HELPER)
-def _split(e, offsets, n_object, rail, w):
+def _split(e, offsets, n_object, rail, w, rail_errors):
     """The object-to-camera map of one machine around the rail, into ``w[6]``, ``w[7]``.
 
     With rail errors ``E`` (zero in ``e``, so only the frames): object rides,
     ``p_camera = A @ (q x + E @ B @ p)``; camera rides,
     ``p_camera = A @ E^-1 @ (B @ p - q x)``, with ``A = w[6]``, ``B = w[7]``
-    (see :meth:`tolalloc.model.chain.Chain.rail_split`). ``w`` is (8, 3, 4) scratch.
+    (see :meth:`tolalloc.model.chain.Chain.rail_split`). ``w`` is (8, 3, 4) scratch;
+    ``rail_errors``: whether the rail's entries of ``e`` count (see :func:`_branch`).
     """
     J = offsets.shape[0] - 1
     op, oq, cp_, cq, E, tmp, A, B = w[0], w[1], w[2], w[3], w[4], w[5], w[6], w[7]
     origin = np.int64(0)  # not the literal 0, for which numba would compile _branch again
-    _branch(e, offsets, origin, n_object, rail, op, oq, E, tmp)
-    _branch(e, offsets, n_object, J, rail, cp_, cq, E, tmp)
+    _branch(e, offsets, origin, n_object, rail, op, oq, E, tmp, rail_errors)
+    _branch(e, offsets, n_object, J, rail, cp_, cq, E, tmp, rail_errors)
     if rail < n_object:
         _invert(cp_, A)
         _compose(A, op, tmp)
@@ -198,7 +204,7 @@ def image_error(errors, chain, img):
     scratch = np.empty((n, 8, 3, 4))
     for i in nb.prange(n):
         w = scratch[i]
-        _split(errors[i], offsets, n_object, rail, w)
+        _split(errors[i], offsets, n_object, rail, w, True)
         A, M, tmp = w[6], w[5], w[4]
         _copy(A, M)
         _compose(M, w[7], tmp)  # M = A @ B: the map at q = 0
@@ -324,30 +330,67 @@ def _horner4(W, k, sa, sb, c0, c1, c2, c3, fresh):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _at(c, i, k, d, length):
-    """``c[i, k, d]``, or zero past ``length`` (a series' terms above its degree)."""
-    return c[i, k, d] if d < length else 0.0
+def _at(c, k, d, length):
+    """``c[k, d]``, or zero past ``length`` (a series' terms above its degree)."""
+    return c[k, d] if d < length else 0.0
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _series(W, k, c, i, length, sa, sb):
-    """Component ``k`` and its derivative from machine ``i``'s merged power series in
-    ``s = sa q + sb``, coefficients ``c[i, k, :length]``, constant first.
+def _series(W, k, c, length, sa, sb):
+    """Component ``k`` and its derivative from a machine's merged power series in
+    ``s = sa q + sb``, coefficients ``c[k, :length]``, constant first (see
+    :func:`_machine_series`).
 
-    Four coefficients a loop over the points (zeros above the degree change no
-    bit). ``c`` is indexed, not sliced: a view costs more than a short loop.
+    A series of degree 3 or less in one loop over the points, by Horner's rule from
+    its leading coefficient (the paper's rail: cubics and quadratics); a longer one
+    four coefficients a loop (zeros above the degree change no bit). ``c`` is
+    indexed, not sliced: a view costs more than a short loop.
     """
+    if length > 4:
+        _long_series(W, k, c, length, sa, sb)
+        return
+    v, d = _VALS + k, _DERS + k
+    c0, c1 = c[k, 0], _at(c, k, 1, length)
+    c2, c3 = _at(c, k, 2, length), _at(c, k, 3, length)
+    if length == 4:
+        for j in range(W.shape[1]):
+            s = sa * W[_Q, j] + sb
+            p = c3 * s + c2
+            dp = p + c3 * s
+            p = p * s + c1
+            dp = dp * s + p
+            W[v, j] = p * s + c0
+            W[d, j] = sa * dp
+    elif length == 3:
+        for j in range(W.shape[1]):
+            s = sa * W[_Q, j] + sb
+            p = c2 * s + c1
+            W[v, j] = p * s + c0
+            W[d, j] = sa * (p + c2 * s)
+    elif length == 2:
+        for j in range(W.shape[1]):
+            W[v, j] = c1 * (sa * W[_Q, j] + sb) + c0
+            W[d, j] = sa * c1
+    else:
+        _fill(W, v, c0)
+        _fill(W, d, 0.0)
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _long_series(W, k, c, length, sa, sb):
+    """:func:`_series` of degree 4 or more, four coefficients a loop over the points."""
     chunks = (length + 3) // 4
     for ch in range(chunks - 1, -1, -1):
         b = 4 * ch
-        c0, c1 = c[i, k, b], _at(c, i, k, b + 1, length)
-        c2, c3 = _at(c, i, k, b + 2, length), _at(c, i, k, b + 3, length)
+        c0, c1 = c[k, b], _at(c, k, b + 1, length)
+        c2, c3 = _at(c, k, b + 2, length), _at(c, k, b + 3, length)
         _horner4(W, k, sa, sb, c0, c1, c2, c3, ch == chunks - 1)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _periodic(W, k, amplitude, wavenumber, phase, part):
-    """Add ``amplitude sin(k q + phase)`` and its derivative to component ``k``.
+def _periodic(W, k, amplitude, wavenumber, phase, part, fresh, base):
+    """Add ``amplitude sin(k q + phase)`` and its derivative to component ``k`` (to
+    ``base`` and zero if ``fresh``).
 
     By the angle-sum rule about the anchor: ``sin(theta + x)`` with ``theta = k anchor
     + phase`` (rows ``_PER + 2 part`` and the next hold its sine and cosine) and
@@ -362,7 +405,8 @@ def _periodic(W, k, amplitude, wavenumber, phase, part):
         far |= abs(x) > MID_ANGLE
         sx, cx = _sincos_mid(x)
         st, ct = W[rs, j], W[rc, j]
-        value, derivative = W[v, j], W[d, j]
+        value, derivative = W[v, j], W[d, j]  # read in both arms: a selection vectorises
+        value, derivative = (base, 0.0) if fresh else (value, derivative)
         W[_ACC, j], W[_ACCD, j] = value, derivative  # kept for a far point's sum
         W[v, j] = value + amplitude * (st * cx + ct * sx)
         W[d, j] = derivative + slope * (ct * cx - st * sx)
@@ -374,13 +418,34 @@ def _periodic(W, k, amplitude, wavenumber, phase, part):
                 W[d, j] = W[_ACCD, j] + slope * np.cos(t)
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _periodic_guess(W, k, amplitude, wavenumber, part, fresh, base):
+    """:func:`_periodic` by the angle-sum rule's first terms (``sin x`` to ``x^3``,
+    ``cos x`` to ``x^2``): for :func:`_guess` only, whose error changes no result."""
+    rs, rc, v, d = _PER + 2 * part, _PER + 2 * part + 1, _VALS + k, _DERS + k
+    slope = amplitude * wavenumber
+    for j in range(W.shape[1]):
+        x = wavenumber * (W[_Q, j] - W[_ANCHOR, j])
+        x2 = 0.5 * x * x
+        sx, cx = x - (1.0 / 3.0) * x * x2, 1.0 - x2
+        st, ct = W[rs, j], W[rc, j]
+        value, derivative = W[v, j], W[d, j]  # read in both arms: a selection vectorises
+        value, derivative = (base, 0.0) if fresh else (value, derivative)
+        W[v, j] = value + amplitude * (st * cx + ct * sx)
+        W[d, j] = derivative + slope * (ct * cx - st * x)
+
+
 @nb.njit(**_HELPER)
-def _table(W, k, xp, fp):
-    """Add the table ``xp, fp`` (linear between entries) and its slope to component ``k``."""
+def _table(W, k, xp, fp, fresh, base):
+    """Add the table ``xp, fp`` (linear between entries) and its slope to component ``k``
+    (to ``base`` and zero if ``fresh``)."""
     for j in range(W.shape[1]):
         value, slope = _interp_slope(W[_Q, j], xp, fp)
-        W[_VALS + k, j] += value
-        W[_DERS + k, j] += slope
+        if fresh:
+            W[_VALS + k, j], W[_DERS + k, j] = base + value, slope
+        else:
+            W[_VALS + k, j] += value
+            W[_DERS + k, j] += slope
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -399,39 +464,52 @@ def _angles(W, k):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _evaluate(W, i, rail, other, full):
+def _evaluate(W, i, rail, static, poly, other, full, guess):
     """Machine ``i``'s rail errors, their derivatives and the angles' sines and cosines at
-    the rail positions ``W[_Q]``.
+    the rail positions ``W[_Q]``; ``static`` (6,) holds its errors constant along the rail
+    and ``poly`` its merged series (:func:`_machine_series`).
 
     ``other[k]``: component ``k`` has a periodic part or a table (its series, if any,
-    is the constant's row otherwise). Rows that do not change along the rail are
-    written only if ``full`` (once per scratch).
+    is the constant's row otherwise); the first such part of a component without a
+    series writes its rows from the constant (``fresh``), the others add to them. Rows
+    that do not change along the rail are written only if ``full`` (once per scratch).
+    With ``guess``, periodic parts by :func:`_periodic_guess` and no angles' sines.
     """
-    constant, degree, poly = rail.constant, rail.poly_degree, rail.poly
+    constant, degree = static, rail.poly_degree
     sa, sb = rail.s_scale, rail.s_offset
+    pending = 0  # a bit per component whose rows its first part writes
     for k in range(6):
         if degree[k] >= 0:
-            _series(W, k, poly, i, degree[k] + 1, sa, sb)
-        elif other[k] or full:
-            _fill(W, _VALS + k, constant[i, k])
+            _series(W, k, poly, degree[k] + 1, sa, sb)
+        elif other[k]:
+            pending |= 1 << k
+        elif full:
+            _fill(W, _VALS + k, constant[k])
             _fill(W, _DERS + k, 0.0)
     kinds, components, coef = rail.kinds, rail.components, rail.coef
     for p in range(kinds.shape[0]):
         comp = components[p]
+        fresh, base = (pending >> comp) & 1 == 1, constant[comp]
+        pending &= ~(1 << comp)
         if kinds[p] == 1:
             first = rail.coef_start[p]
-            amplitude, phase = coef[i, first], coef[i, first + 1]
-            _periodic(W, comp, amplitude, rail.wavenumber[p], phase, p)
+            amplitude, phase = coef[first, i], coef[first + 1, i]
+            if guess:
+                _periodic_guess(W, comp, amplitude, rail.wavenumber[p], p, fresh, base)
+            else:
+                _periodic(W, comp, amplitude, rail.wavenumber[p], phase, p, fresh, base)
         elif kinds[p] == 2:
             first, length = rail.table_start[p], rail.table_len[p]
             xp, fp = rail.table_x[first : first + length], rail.table_y[first : first + length]
-            _table(W, comp, xp, fp)
+            _table(W, comp, xp, fp, fresh, base)
     for k in range(3):
+        if guess:
+            break
         if degree[3 + k] >= 0 or other[3 + k]:
             _angles(W, k)
         elif full:
-            _fill(W, _SIN + k, np.sin(constant[i, 3 + k]))
-            _fill(W, _COS + k, np.cos(constant[i, 3 + k]))
+            _fill(W, _SIN + k, np.sin(constant[3 + k]))
+            _fill(W, _COS + k, np.cos(constant[3 + k]))
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -467,6 +545,40 @@ def _rail_vector(W, j, q, camera_side):
     return x, y, z, dx + W[_DERS, j] + 1.0, dy + W[_DERS + 1, j], dz + W[_DERS + 2, j]
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _guess(W, A, nominal, camera_side):
+    """A first Newton step of every point's crossing, the rail's rotation taken to first
+    order: ``R w = w + eps x w`` (a start for the exact passes of :func:`_newton`,
+    which alone decide when a point is solved; this step's error only changes how
+    many of them it takes). Rows ``_VALS`` and ``_DERS`` hold the profiles at ``W[_Q]``."""
+    inv_nominal = 1.0 / nominal
+    a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
+    sign = -1.0 if camera_side else 1.0
+    for j in range(W.shape[1]):
+        q = W[_Q, j]
+        wx, wy, wz = W[_WX, j], W[_WY, j], W[_WZ, j]
+        if camera_side:  # a0 (w - delta - q x) - eps . ((w - q x) x a0)
+            wx = wx - q
+        cx, cy, cz = wy * a02 - wz * a01, wz * a00 - wx * a02, wx * a01 - wy * a00
+        e0, e1, e2 = W[_VALS + 3, j], W[_VALS + 4, j], W[_VALS + 5, j]
+        r0, r1, r2 = W[_DERS + 3, j], W[_DERS + 4, j], W[_DERS + 5, j]
+        f = (
+            a00 * wx + a01 * wy + a02 * wz + a03
+            + sign * (a00 * W[_VALS, j] + a01 * W[_VALS + 1, j] + a02 * W[_VALS + 2, j])
+            + sign * (e0 * cx + e1 * cy + e2 * cz)
+        )  # fmt: skip
+        if not camera_side:
+            f += a00 * q
+        slope = sign * (
+            a00 * (1.0 + W[_DERS, j]) + a01 * W[_DERS + 1, j] + a02 * W[_DERS + 2, j]
+            + r0 * cx + r1 * cy + r2 * cz
+        )  # fmt: skip
+        if camera_side:  # d/dq of (w - q x) x a0 is (0, a02, -a01)
+            slope -= e1 * a02 - e2 * a01
+        exact = slope * inv_nominal > 0.25
+        W[_Q, j] = q - f / (slope if exact else nominal)
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
 def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     """One Newton step, with the exact derivative, of every unsolved point's crossing.
@@ -476,7 +588,7 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     It is solved when its step ``h`` is within the tolerance or, the derivative
     being exact and the point within the series' bounds (``|s| <= rho``), when
     ``(a size + b) h^2`` is below an eighth of it, ``(a, b) = curvature`` bounding
-    |v''| (:attr:`PackedRail.curvature`): the error left after the step is smaller.
+    |v''| (:func:`_machine_curvature`): the error left after the step is smaller.
     It then takes the step into its crossing and, to first order, into its camera y
     and z (rows ``_QF``, ``_YF``, ``_ZF``); later passes leave it alone. Branch-free,
     so that the loop vectorises (a fifth row stored, or a row read only in one arm of
@@ -571,9 +683,105 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
     return remaining
 
 
+@nb.njit(**_HELPER)
+def _series_length(rail):
+    """Coefficients of the longest merged series, at least one (``D + 1``)."""
+    length = 1
+    for k in range(6):
+        length = max(length, rail.poly_degree[k] + 1)
+    return length
+
+
+@nb.njit(**_HELPER)
+def _static(rail, i, e, joint, static):
+    """Machine ``i``'s rail errors constant along the travel into ``static`` (6,): its
+    profiles' constants plus the rail joint's entries of its error vector ``e``."""
+    for k in range(6):
+        static[k] = rail.constant[i, k] + e[6 * joint + k]
+
+
+@nb.njit(**_HELPER)
+def _machine_series(rail, i, static, poly):
+    """Machine ``i``'s power series in ``s`` per component into ``poly`` (6, D + 1),
+    constant first: its series parts summed in order, the component's constant
+    (``static``, see :func:`_static`) added.
+    The kernel evaluates these, not the parts one by one."""
+    for k in range(6):
+        for d in range(poly.shape[1]):
+            poly[k, d] = 0.0
+    for p in range(rail.kinds.shape[0]):
+        if rail.kinds[p] == 0:
+            k, first = rail.components[p], rail.coef_start[p]
+            for d in range(rail.coef_len[p]):
+                poly[k, d] += rail.coef[first + d, i]
+    for k in range(6):
+        if rail.poly_degree[k] >= 0:
+            poly[k, 0] += static[k]
+
+
+@nb.njit(**_HELPER)
+def _machine_curvature(rail, i, static, poly):
+    """``a, b`` (1/mm^2, 1/mm) with ``a size + b >= |v''|`` for machine ``i``, ``v`` a
+    point's camera-side vector, from its merged series ``poly`` (:func:`_machine_series`).
+
+    ``v`` is ``R(eps) w + delta + q x`` (object rides) or ``R(eps)^T (w - delta - q x)``
+    (camera rides). With ``R`` a product of rotations, ``|(R w)''| <= |w| (sum |eps''|
+    + (sum |eps'|)^2)``, and the rest adds ``2 sum |eps'| (sum |delta'| + 1) + sum
+    |delta''|``; ``size`` bounds ``|w| + |q|`` and ``sum |delta|`` is added to it.
+    Each sum is of per-part bounds over ``|s| <= SERIES_BOUND + S_MARGIN``: a series'
+    from its absolute coefficients, a sine's from its amplitude; a table's slope jumps,
+    so any table makes the bound infinite.
+    """
+    sa, rho = rail.s_scale, SERIES_BOUND + S_MARGIN
+    d0, d1, d2, e1, e2 = 0.0, 0.0, 0.0, 0.0, 0.0
+    for k in range(6):
+        m0, m1, m2 = abs(static[k]), 0.0, 0.0
+        if rail.poly_degree[k] >= 0:
+            m0 = 0.0
+            r0, r1, r2 = 1.0, 0.0, 0.0  # rho^d and the derivatives' factors d rho^(d-1) sa, ...
+            for d in range(rail.poly_degree[k] + 1):
+                c = abs(poly[k, d])
+                m0 += c * r0
+                m1 += c * r1
+                m2 += c * r2
+                r2 = (d + 1) * sa * r1
+                r1 = (d + 1) * sa * r0
+                r0 *= rho
+        if k < 3:
+            d0, d1, d2 = d0 + m0, d1 + m1, d2 + m2
+        else:
+            e1, e2 = e1 + m1, e2 + m2
+    for p in range(rail.kinds.shape[0]):
+        if rail.kinds[p] == 2:
+            return np.inf, np.inf
+        if rail.kinds[p] == 1:
+            a, k = abs(rail.coef[rail.coef_start[p], i]), rail.wavenumber[p]
+            if rail.components[p] < 3:
+                d0, d1, d2 = d0 + a, d1 + a * k, d2 + a * k * k
+            else:
+                e1, e2 = e1 + a * k, e2 + a * k * k
+    a = e2 + e1 * e1
+    return a, d0 * a + 2.0 * e1 * (d1 + 1.0) + d2
+
+
+@nb.njit(cache=True, fastmath=False, error_model="numpy")
+def series_and_curvature(rail):
+    """Every machine's merged series (n, 6, D + 1) and curvature bound (n, 2) as the
+    profile kernel computes them, machine by machine (:func:`_machine_series`,
+    :func:`_machine_curvature`): for tests and inspection."""
+    n = rail.constant.shape[0]
+    poly = np.empty((n, 6, _series_length(rail)))
+    curvature = np.empty((n, 2))
+    for i in range(n):
+        static = rail.constant[i]
+        _machine_series(rail, i, static, poly[i])
+        curvature[i, 0], curvature[i, 1] = _machine_curvature(rail, i, static, poly[i])
+    return poly, curvature
+
+
 @nb.njit(**{**_HELPER, "fastmath": {"contract"}})
 def _profile_machine(
-    i, e, chain, img, rail, anchor, trig, other, rho, passes, W, w8, ox, oy, bracketed
+    i, e, chain, img, rail, anchor, trig, other, rho, passes, W, static, poly, w8, ox, oy, bracketed
 ):
     """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
 
@@ -585,41 +793,47 @@ def _profile_machine(
     numbers depend on nothing but itself. ``trig`` (2 P, m) holds the sines and
     cosines of the periodic parts' ``k anchor``, ``other`` (6,) flags the components
     with a periodic part or a table, ``|s| <= rho`` is where the curvature bound
-    holds; ``W`` (``_PER + 2 P``, m) and ``w8`` (8, 3, 4) are scratch.
+    holds; ``W`` (``_PER + 2 P``, m), ``static`` (6,), ``poly`` (6, D + 1) and ``w8``
+    (8, 3, 4) are scratch.
 
     ``fastmath={"contract"}`` lets a product and a sum fuse into one rounding (FMA)
     in the helpers inlined here; the table lookup and the chain, compiled on their
     own, keep plain roundings (the chain's are the closed form's).
     """
     px, py, m, P = img.px, img.py, img.px.shape[0], rail.kinds.shape[0]
-    _split(e, chain.offsets, chain.n_object, chain.rail, w8)
+    _split(e, chain.offsets, chain.n_object, chain.rail, w8, False)
     A, B = w8[6], w8[7]
     camera_side = chain.rail >= chain.n_object
     nominal = -A[0, 0] if camera_side else A[0, 0]
     for p in range(P):
         if rail.kinds[p] == 1:  # sin and cos of k anchor + phase, by the angle-sum rule
-            phase = rail.coef[i, rail.coef_start[p] + 1]
+            phase = rail.coef[rail.coef_start[p] + 1, i]
             sp, cp = np.sin(phase), np.cos(phase)
             for j in range(m):
                 W[_PER + 2 * p, j] = trig[2 * p, j] * cp + trig[2 * p + 1, j] * sp
                 W[_PER + 2 * p + 1, j] = trig[2 * p + 1, j] * cp - trig[2 * p, j] * sp
-    curvature = rail.curvature[i, 0], rail.curvature[i, 1]
+    _static(rail, i, e, chain.rail, static)
+    _machine_series(rail, i, static, poly)
+    curvature = _machine_curvature(rail, i, static, poly)
     b00, b01, b03, b10, b11, b13 = B[0, 0], B[0, 1], B[0, 3], B[1, 0], B[1, 1], B[1, 3]
     b20, b21, b23 = B[2, 0], B[2, 1], B[2, 3]
     a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
+    inv_nominal = 1.0 / nominal
     for j in range(m):  # two loops of few stores each vectorise
         W[_WX, j] = b00 * px[j] + b01 * py[j] + b03
         W[_WY, j] = b10 * px[j] + b11 * py[j] + b13
         W[_WZ, j] = b20 * px[j] + b21 * py[j] + b23
     for j in range(m):
         x, y, z = W[_WX, j], W[_WY, j], W[_WZ, j]
-        q = -(a00 * x + a01 * y + a02 * z + a03) / nominal  # the crossing without the rail
-        W[_Q, j], W[_ANCHOR, j], W[_QF, j] = q, anchor[j], np.nan
+        q = -(a00 * x + a01 * y + a02 * z + a03) * inv_nominal  # the crossing without the rail
+        W[_Q, j], W[_QF, j] = q, np.nan
         W[_SIZE, j] = abs(x) + abs(y) + abs(z) + abs(q) + abs(a03)
+    _evaluate(W, i, rail, static, poly, other, True, True)
+    _guess(W, A, nominal, camera_side)
     sa, sb = rail.s_scale, rail.s_offset
     left = 0
     for it in range(passes):
-        _evaluate(W, i, rail, other, it == 0)
+        _evaluate(W, i, rail, static, poly, other, it == 0, False)
         last = it == passes - 1
         if bracketed is None:  # pruned at compile time: no bracketed passes compiled in
             left = _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, False)
@@ -657,7 +871,8 @@ def profile_image_error(
     Parameters
     ----------
     errors : (n, 6 J)
-        Error vectors, mm and rad, with zeros at the rail's six entries.
+        Error vectors, mm and rad. The rail's six entries, constant along the travel,
+        are added to ``rail.constant``.
     chain : ChainFrames
     img : Imaging
         See :func:`image_error`.
@@ -695,7 +910,10 @@ def profile_image_error(
             trig[2 * p, j] = np.sin(rail.wavenumber[p] * anchor[j])
             trig[2 * p + 1, j] = np.cos(rail.wavenumber[p] * anchor[j])
     W = np.empty((_PER + 2 * P + 2, m))  # the last two rows: the bracketed passes' bounds
+    static, poly = np.empty(6), np.empty((6, _series_length(rail)))
     w8 = np.empty((8, 3, 4))
+    for j in range(m):
+        W[_ANCHOR, j] = anchor[j]  # no machine writes this row
     for i in range(start, stop):
         if bracketed is not None and not unsolved[i]:
             continue
@@ -711,6 +929,8 @@ def profile_image_error(
             rho,
             passes,
             W,
+            static,
+            poly,
             w8,
             out_x[i],
             out_y[i],

@@ -8,7 +8,7 @@ from functools import cache
 import numpy as np
 from numpy.polynomial import legendre, polynomial
 
-from tolalloc.model.kernel_inputs import S_MARGIN, SERIES_BOUND, PackedRail
+from tolalloc.model.kernel_inputs import PackedRail
 
 
 class RailProfiles:
@@ -87,9 +87,13 @@ class RailProfiles:
         ----------
         extra : ndarray, shape (n, 6), optional
             Constants to add (the rail's static errors), as in :meth:`__call__`.
+
+        The kernel merges each machine's series and bounds its curvature itself,
+        machine by machine in its threads (:func:`tolalloc.model.kernels.series_and_curvature`).
         """
         kinds, comps, starts, lens, scal, tstart, tlen = [], [], [], [], [], [], []
         columns, tx, ty = [], [], []
+        degree = np.full(6, -1, dtype=np.int64)
         for kind, component, data in self.parts:
             kinds.append(("poly", "periodic", "table").index(kind))
             comps.append(component)
@@ -97,6 +101,7 @@ class RailProfiles:
             tstart.append(sum(len(x) for x in tx))
             if kind == "poly":
                 block, k, x, y = data[0], 0.0, [], []
+                degree[component] = max(degree[component], len(block) - 1)
             elif kind == "periodic":
                 block, k, x, y = np.vstack([data[0], data[1]]), data[2], [], []
             else:
@@ -107,11 +112,10 @@ class RailProfiles:
             tlen.append(len(x))
             tx.append(np.asarray(x, float))
             ty.append(np.asarray(y, float))
-        coef = np.ascontiguousarray(np.vstack(columns).T) if columns else np.zeros((self.n, 0))
+        coef = np.vstack(columns) if columns else np.zeros((0, self.n))
         ints = [np.array(v, dtype=np.int64) for v in (kinds, comps, starts, lens, tstart, tlen)]
         constant = self.constant if extra is None else self.constant + extra
         sa, sb = self.s_map()
-        terms, degree = self._merged_series(constant)
         return PackedRail(
             constant=np.ascontiguousarray(constant, dtype=float),
             kinds=ints[0],
@@ -119,77 +123,15 @@ class RailProfiles:
             coef_start=ints[2],
             coef_len=ints[3],
             wavenumber=np.array(scal, float),
-            coef=coef,
+            coef=np.ascontiguousarray(coef, dtype=float),
             table_x=np.concatenate([np.zeros(0), *tx]),  # a rail of constants has no parts
             table_y=np.concatenate([np.zeros(0), *ty]),
             table_start=ints[4],
             table_len=ints[5],
             s_scale=float(sa),
             s_offset=float(sb),
-            poly=np.ascontiguousarray(terms.transpose(2, 0, 1)),
             poly_degree=degree,
-            curvature=self._curvature(terms, degree, constant),
         )
-
-    def _curvature(self, terms, degree, constant):
-        """``(n, 2)``: ``a, b`` with ``a size + b >= |v''|``, ``v`` a point's camera-side vector.
-
-        ``v`` is ``R(eps) w + delta + q x`` (object rides) or ``R(eps)^T (w - delta - q x)``
-        (camera rides). With ``R`` a product of rotations, ``|(R w)''| <= |w| (sum |eps''|
-        + (sum |eps'|)^2)``, and the rest adds ``2 sum |eps'| (sum |delta'| + 1) + sum
-        |delta''|``; ``size`` bounds ``|w| + |q|`` and ``sum |delta|`` is added to it.
-        Each sum is of per-part bounds over ``|s| <= SERIES_BOUND + S_MARGIN``: a series'
-        from its absolute coefficients (``terms``, see :meth:`_merged_series`), a sine's
-        from its amplitude; a table's slope jumps, so any table makes the bound infinite.
-        Summed term by term in a fixed order, so that a machine's bound does not depend
-        on the others.
-        """
-        sa, rho = self.s_map()[0], SERIES_BOUND + S_MARGIN
-        d0, d1, d2, e1, e2 = (np.zeros(self.n) for _ in range(5))
-        for k in range(6):
-            m0, m1, m2 = np.abs(constant[:, k]), 0.0, 0.0
-            if degree[k] >= 0:
-                m0, m1, m2 = np.zeros(self.n), np.zeros(self.n), np.zeros(self.n)
-                for d in range(degree[k] + 1):
-                    c = np.abs(terms[k, d])
-                    m0 += c * rho**d
-                    m1 += c * (d * rho ** max(d - 1, 0) * sa)
-                    m2 += c * (d * (d - 1) * rho ** max(d - 2, 0) * sa * sa)
-            if k < 3:
-                d0, d1, d2 = d0 + m0, d1 + m1, d2 + m2
-            else:
-                e1, e2 = e1 + m1, e2 + m2
-        for kind, component, data in self.parts:
-            if kind == "table":
-                return np.full((self.n, 2), np.inf)
-            if kind == "periodic":
-                a, k = np.abs(data[0]), data[2]
-                if component < 3:
-                    d0, d1, d2 = d0 + a, d1 + a * k, d2 + a * k * k
-                else:
-                    e1, e2 = e1 + a * k, e2 + a * k * k
-        a = e2 + e1 * e1
-        return np.column_stack([a, d0 * a + 2.0 * e1 * (d1 + 1.0) + d2])
-
-    def _merged_series(self, constant):
-        """Per component and power, each machine's series parts summed and the
-        component's constant added: ``terms`` (6, D + 1, n), and the degrees (6,),
-        -1 for a component without a series.
-
-        Machines last, so that each sum runs over contiguous rows; ``poly`` of
-        :class:`~tolalloc.model.kernel_inputs.PackedRail` is its transpose.
-        """
-        degree = np.full(6, -1, dtype=np.int64)
-        for kind, component, data in self.parts:
-            if kind == "poly":
-                degree[component] = max(degree[component], len(data[0]) - 1)
-        terms = np.zeros((6, max(int(degree.max()), 0) + 1, self.n))
-        for kind, component, data in self.parts:
-            if kind == "poly":
-                terms[component, : len(data[0])] += data[0]
-        for k in np.flatnonzero(degree >= 0):
-            terms[k, 0] += constant[:, k]
-        return terms, degree
 
 
 def scaled_legendre(shape_coefficients, amplitude, centre):
