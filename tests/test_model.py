@@ -583,3 +583,44 @@ def test_the_model_refuses_points_of_another_shape(paper):
             call(np.zeros((4, 3)))
     one = paper.model.image_error(np.zeros(36), [10.0, 20.0])  # one machine, one point
     assert one[0].shape == (1, 1) and one[0][0, 0] == 0.0
+
+
+def _one_exact_pass(model, static, points, rail):
+    """The profile kernel's output after one exact pass (NaN where a point is unsolved),
+    and after as many as it needs."""
+    from tolalloc.model import kernels
+
+    errors = np.ascontiguousarray(static, dtype=float)
+    x_ideal, y_ideal = model._ideal_image(points)
+    frames, imaging = model._kernel_inputs(points, x_ideal[0], y_ideal[0])
+    n, m = errors.shape[0], len(points)
+    outs = []
+    for passes in (1, kernels.FAST_PASSES):
+        out = np.empty((2, n, m))
+        unsolved = np.zeros(n, dtype=np.bool_)
+        packed = rail.packed()
+        kernels.profile_image_error(errors, frames, imaging, packed, passes, 0, n, *out, unsolved)
+        outs.append(out)
+    return outs
+
+
+@pytest.mark.parametrize("spec", [None, CAMERA_RIDES], ids=["paper", "camera_rides"])
+def test_the_first_order_step_leaves_one_exact_pass(paper, spec):
+    """The kernel's first step (a first-order model of the rail) lands close enough that
+    the first exact Newton pass solves every point of a lead error, straightness and a
+    pitch of the paper's sizes (two exact passes without it): the same bits as a run
+    allowed eight passes. The step decides nothing itself; this is what makes it pay."""
+    from tolalloc.model.profiles import RailProfiles
+
+    model = paper.model if spec is None else ErrorModel(as_chain(spec), CAMERA)
+    rng = np.random.default_rng(12)
+    n, S = 200, len(model.sources)
+    static = random_errors(rng, n, S, 0.02, 1e-4)
+    rail = RailProfiles(n, (-500.0, 500.0))
+    rail.add_periodic(0, rng.uniform(-5e-3, 5e-3, n), rng.uniform(0, 6, n), 10.0)
+    rail.add_polynomial(1, rng.normal(size=(4, n)) * 1e-3)
+    rail.add_polynomial(4, rng.normal(size=(3, n)) * 2e-5)
+    rail.add_periodic(5, np.full(n, 1e-5), rng.uniform(0, 6, n), 37.0)
+    one, many = _one_exact_pass(model, static, paper.field_mm, rail)
+    assert not np.isnan(one).any()
+    np.testing.assert_array_equal(one, many)

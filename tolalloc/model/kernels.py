@@ -342,8 +342,9 @@ def _series(W, k, c, length, sa, sb):
     :func:`_machine_series`).
 
     A series of degree 3 or less in one loop over the points, by Horner's rule from
-    its leading coefficient (the paper's rail: cubics and quadratics); a longer one
-    four coefficients a loop (zeros above the degree change no bit). ``c`` is
+    its leading coefficient ``c3`` (zero above the degree: a zero product adds
+    nothing, so a quadratic gets the bits it would alone, and one loop compiles
+    faster than one per degree); a longer one four coefficients a loop. ``c`` is
     indexed, not sliced: a view costs more than a short loop.
     """
     if length > 4:
@@ -352,28 +353,14 @@ def _series(W, k, c, length, sa, sb):
     v, d = _VALS + k, _DERS + k
     c0, c1 = c[k, 0], _at(c, k, 1, length)
     c2, c3 = _at(c, k, 2, length), _at(c, k, 3, length)
-    if length == 4:
-        for j in range(W.shape[1]):
-            s = sa * W[_Q, j] + sb
-            p = c3 * s + c2
-            dp = p + c3 * s
-            p = p * s + c1
-            dp = dp * s + p
-            W[v, j] = p * s + c0
-            W[d, j] = sa * dp
-    elif length == 3:
-        for j in range(W.shape[1]):
-            s = sa * W[_Q, j] + sb
-            p = c2 * s + c1
-            W[v, j] = p * s + c0
-            W[d, j] = sa * (p + c2 * s)
-    elif length == 2:
-        for j in range(W.shape[1]):
-            W[v, j] = c1 * (sa * W[_Q, j] + sb) + c0
-            W[d, j] = sa * c1
-    else:
-        _fill(W, v, c0)
-        _fill(W, d, 0.0)
+    for j in range(W.shape[1]):
+        s = sa * W[_Q, j] + sb
+        p = c3 * s + c2
+        dp = p + c3 * s
+        p = p * s + c1
+        dp = dp * s + p
+        W[v, j] = p * s + c0
+        W[d, j] = sa * dp
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -388,9 +375,8 @@ def _long_series(W, k, c, length, sa, sb):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _periodic(W, k, amplitude, wavenumber, phase, part, fresh, base):
-    """Add ``amplitude sin(k q + phase)`` and its derivative to component ``k`` (to
-    ``base`` and zero if ``fresh``).
+def _periodic(W, k, amplitude, wavenumber, phase, part):
+    """Add ``amplitude sin(k q + phase)`` and its derivative to component ``k``.
 
     By the angle-sum rule about the anchor: ``sin(theta + x)`` with ``theta = k anchor
     + phase`` (rows ``_PER + 2 part`` and the next hold its sine and cosine) and
@@ -405,8 +391,7 @@ def _periodic(W, k, amplitude, wavenumber, phase, part, fresh, base):
         far |= abs(x) > MID_ANGLE
         sx, cx = _sincos_mid(x)
         st, ct = W[rs, j], W[rc, j]
-        value, derivative = W[v, j], W[d, j]  # read in both arms: a selection vectorises
-        value, derivative = (base, 0.0) if fresh else (value, derivative)
+        value, derivative = W[v, j], W[d, j]
         W[_ACC, j], W[_ACCD, j] = value, derivative  # kept for a far point's sum
         W[v, j] = value + amplitude * (st * cx + ct * sx)
         W[d, j] = derivative + slope * (ct * cx - st * sx)
@@ -419,7 +404,7 @@ def _periodic(W, k, amplitude, wavenumber, phase, part, fresh, base):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _periodic_guess(W, k, amplitude, wavenumber, part, fresh, base):
+def _periodic_guess(W, k, amplitude, wavenumber, part):
     """:func:`_periodic` by the angle-sum rule's first terms (``sin x`` to ``x^3``,
     ``cos x`` to ``x^2``): for :func:`_guess` only, whose error changes no result."""
     rs, rc, v, d = _PER + 2 * part, _PER + 2 * part + 1, _VALS + k, _DERS + k
@@ -429,23 +414,18 @@ def _periodic_guess(W, k, amplitude, wavenumber, part, fresh, base):
         x2 = 0.5 * x * x
         sx, cx = x - (1.0 / 3.0) * x * x2, 1.0 - x2
         st, ct = W[rs, j], W[rc, j]
-        value, derivative = W[v, j], W[d, j]  # read in both arms: a selection vectorises
-        value, derivative = (base, 0.0) if fresh else (value, derivative)
+        value, derivative = W[v, j], W[d, j]
         W[v, j] = value + amplitude * (st * cx + ct * sx)
         W[d, j] = derivative + slope * (ct * cx - st * x)
 
 
 @nb.njit(**_HELPER)
-def _table(W, k, xp, fp, fresh, base):
-    """Add the table ``xp, fp`` (linear between entries) and its slope to component ``k``
-    (to ``base`` and zero if ``fresh``)."""
+def _table(W, k, xp, fp):
+    """Add the table ``xp, fp`` (linear between entries) and its slope to component ``k``."""
     for j in range(W.shape[1]):
         value, slope = _interp_slope(W[_Q, j], xp, fp)
-        if fresh:
-            W[_VALS + k, j], W[_DERS + k, j] = base + value, slope
-        else:
-            W[_VALS + k, j] += value
-            W[_DERS + k, j] += slope
+        W[_VALS + k, j] += value
+        W[_DERS + k, j] += slope
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -470,38 +450,32 @@ def _evaluate(W, i, rail, static, poly, other, full, guess):
     and ``poly`` its merged series (:func:`_machine_series`).
 
     ``other[k]``: component ``k`` has a periodic part or a table (its series, if any,
-    is the constant's row otherwise); the first such part of a component without a
-    series writes its rows from the constant (``fresh``), the others add to them. Rows
-    that do not change along the rail are written only if ``full`` (once per scratch).
+    is the constant's row otherwise). Rows that do not change along the rail are
+    written only if ``full`` (once per scratch).
     With ``guess``, periodic parts by :func:`_periodic_guess` and no angles' sines.
     """
     constant, degree = static, rail.poly_degree
     sa, sb = rail.s_scale, rail.s_offset
-    pending = 0  # a bit per component whose rows its first part writes
     for k in range(6):
         if degree[k] >= 0:
             _series(W, k, poly, degree[k] + 1, sa, sb)
-        elif other[k]:
-            pending |= 1 << k
-        elif full:
+        elif other[k] or full:
             _fill(W, _VALS + k, constant[k])
             _fill(W, _DERS + k, 0.0)
     kinds, components, coef = rail.kinds, rail.components, rail.coef
     for p in range(kinds.shape[0]):
         comp = components[p]
-        fresh, base = (pending >> comp) & 1 == 1, constant[comp]
-        pending &= ~(1 << comp)
         if kinds[p] == 1:
             first = rail.coef_start[p]
             amplitude, phase = coef[first, i], coef[first + 1, i]
             if guess:
-                _periodic_guess(W, comp, amplitude, rail.wavenumber[p], p, fresh, base)
+                _periodic_guess(W, comp, amplitude, rail.wavenumber[p], p)
             else:
-                _periodic(W, comp, amplitude, rail.wavenumber[p], phase, p, fresh, base)
+                _periodic(W, comp, amplitude, rail.wavenumber[p], phase, p)
         elif kinds[p] == 2:
             first, length = rail.table_start[p], rail.table_len[p]
             xp, fp = rail.table_x[first : first + length], rail.table_y[first : first + length]
-            _table(W, comp, xp, fp, fresh, base)
+            _table(W, comp, xp, fp)
     for k in range(3):
         if guess:
             break
@@ -550,15 +524,16 @@ def _guess(W, A, nominal, camera_side):
     """A first Newton step of every point's crossing, the rail's rotation taken to first
     order: ``R w = w + eps x w`` (a start for the exact passes of :func:`_newton`,
     which alone decide when a point is solved; this step's error only changes how
-    many of them it takes). Rows ``_VALS`` and ``_DERS`` hold the profiles at ``W[_Q]``."""
+    many of them it takes). Rows ``_VALS`` and ``_DERS`` hold the profiles at ``W[_Q]``.
+    Branch-free in ``camera_side`` (by factors of 0 and 1): one loop to compile, not two."""
     inv_nominal = 1.0 / nominal
     a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
-    sign = -1.0 if camera_side else 1.0
+    cs = 1.0 if camera_side else 0.0
+    sign, object_rides = 1.0 - 2.0 * cs, 1.0 - cs
     for j in range(W.shape[1]):
         q = W[_Q, j]
         wx, wy, wz = W[_WX, j], W[_WY, j], W[_WZ, j]
-        if camera_side:  # a0 (w - delta - q x) - eps . ((w - q x) x a0)
-            wx = wx - q
+        wx = wx - cs * q  # camera rides: a0 (w - delta - q x) - eps . ((w - q x) x a0)
         cx, cy, cz = wy * a02 - wz * a01, wz * a00 - wx * a02, wx * a01 - wy * a00
         e0, e1, e2 = W[_VALS + 3, j], W[_VALS + 4, j], W[_VALS + 5, j]
         r0, r1, r2 = W[_DERS + 3, j], W[_DERS + 4, j], W[_DERS + 5, j]
@@ -566,15 +541,11 @@ def _guess(W, A, nominal, camera_side):
             a00 * wx + a01 * wy + a02 * wz + a03
             + sign * (a00 * W[_VALS, j] + a01 * W[_VALS + 1, j] + a02 * W[_VALS + 2, j])
             + sign * (e0 * cx + e1 * cy + e2 * cz)
-        )  # fmt: skip
-        if not camera_side:
-            f += a00 * q
+        ) + object_rides * a00 * q  # fmt: skip
         slope = sign * (
             a00 * (1.0 + W[_DERS, j]) + a01 * W[_DERS + 1, j] + a02 * W[_DERS + 2, j]
             + r0 * cx + r1 * cy + r2 * cz
-        )  # fmt: skip
-        if camera_side:  # d/dq of (w - q x) x a0 is (0, a02, -a01)
-            slope -= e1 * a02 - e2 * a01
+        ) - cs * (e1 * a02 - e2 * a01)  # fmt: skip  # d/dq of (w - q x) x a0: (0, a02, -a01)
         exact = slope * inv_nominal > 0.25
         W[_Q, j] = q - f / (slope if exact else nominal)
 
@@ -683,7 +654,7 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
     return remaining
 
 
-@nb.njit(**_HELPER)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _series_length(rail):
     """Coefficients of the longest merged series, at least one (``D + 1``)."""
     length = 1
@@ -692,7 +663,7 @@ def _series_length(rail):
     return length
 
 
-@nb.njit(**_HELPER)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _static(rail, i, e, joint, static):
     """Machine ``i``'s rail errors constant along the travel into ``static`` (6,): its
     profiles' constants plus the rail joint's entries of its error vector ``e``."""
@@ -700,7 +671,7 @@ def _static(rail, i, e, joint, static):
         static[k] = rail.constant[i, k] + e[6 * joint + k]
 
 
-@nb.njit(**_HELPER)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _machine_series(rail, i, static, poly):
     """Machine ``i``'s power series in ``s`` per component into ``poly`` (6, D + 1),
     constant first: its series parts summed in order, the component's constant
@@ -719,7 +690,7 @@ def _machine_series(rail, i, static, poly):
             poly[k, 0] += static[k]
 
 
-@nb.njit(**_HELPER)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _machine_curvature(rail, i, static, poly):
     """``a, b`` (1/mm^2, 1/mm) with ``a size + b >= |v''|`` for machine ``i``, ``v`` a
     point's camera-side vector, from its merged series ``poly`` (:func:`_machine_series`).
@@ -828,13 +799,14 @@ def _profile_machine(
         q = -(a00 * x + a01 * y + a02 * z + a03) * inv_nominal  # the crossing without the rail
         W[_Q, j], W[_QF, j] = q, np.nan
         W[_SIZE, j] = abs(x) + abs(y) + abs(z) + abs(q) + abs(a03)
-    _evaluate(W, i, rail, static, poly, other, True, True)
-    _guess(W, A, nominal, camera_side)
     sa, sb = rail.s_scale, rail.s_offset
     left = 0
-    for it in range(passes):
-        _evaluate(W, i, rail, static, poly, other, it == 0, False)
+    for it in range(-1, passes):  # pass -1: the first-order step (one _evaluate compiled)
+        _evaluate(W, i, rail, static, poly, other, it <= 0, it < 0)
         last = it == passes - 1
+        if it < 0:
+            _guess(W, A, nominal, camera_side)
+            continue
         if bracketed is None:  # pruned at compile time: no bracketed passes compiled in
             left = _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, False)
         elif it < FAST_PASSES:
