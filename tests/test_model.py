@@ -599,7 +599,10 @@ def _one_exact_pass(model, static, points, rail):
         out = np.empty((2, n, m))
         unsolved = np.zeros(n, dtype=np.bool_)
         packed = rail.packed()
-        kernels.profile_image_error(errors, frames, imaging, packed, passes, 0, n, *out, unsolved)
+        camera = True if frames.rail >= frames.n_object else None
+        kernels.profile_image_error(
+            errors, frames, imaging, packed, passes, 0, n, *out, unsolved, None, camera
+        )
         outs.append(out)
     return outs
 

@@ -189,6 +189,7 @@ class ErrorModel:
             )
         packed = rail.packed()  # the kernel adds the rail's static errors from errors
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
+        camera = True if frames.rail >= frames.n_object else None  # a type: one compiled each
         n, m = errors.shape[0], len(imaging.px)
         out_x, out_y = (np.empty((n, m)), np.empty((n, m))) if out is None else out
 
@@ -197,7 +198,7 @@ class ErrorModel:
         def rows(bounds):
             kernels.profile_image_error(
                 errors, frames, imaging, packed, kernels.FAST_PASSES, *bounds, out_x, out_y,
-                unsolved,
+                unsolved, None, camera,
             )  # fmt: skip
 
         # Contiguous ranges of machines in threads (the kernel releases the GIL);
@@ -219,7 +220,7 @@ class ErrorModel:
             flagged = np.flatnonzero(unsolved)
             kernels.profile_image_error(
                 errors, frames, imaging, packed, MAX_PASSES, flagged[0], flagged[-1] + 1,
-                out_x, out_y, unsolved, True,
+                out_x, out_y, unsolved, True, camera,
             )  # fmt: skip
         return out_x, out_y
 

@@ -487,7 +487,7 @@ def _evaluate(W, i, rail, static, poly, other, full, guess):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _rail_vector(W, j, q, camera_side):
+def _rail_vector(W, j, q, camera):
     """Point ``j``'s vector before ``A`` at rail position ``q`` and its derivative along the rail.
 
     Forward-mode differentiation of the rotations: rotating by an angle at rate ``a``
@@ -496,7 +496,7 @@ def _rail_vector(W, j, q, camera_side):
     s0, s1, s2 = W[_SIN, j], W[_SIN + 1, j], W[_SIN + 2, j]
     c0, c1, c2 = W[_COS, j], W[_COS + 1, j], W[_COS + 2, j]
     a0, a1, a2 = W[_DERS + 3, j], W[_DERS + 4, j], W[_DERS + 5, j]
-    if camera_side:  # (Rz Ry Rx)^T (w - delta - q x)
+    if camera is not None:  # the camera rides: (Rz Ry Rx)^T (w - delta - q x)
         x = W[_WX, j] - W[_VALS, j] - q
         y = W[_WY, j] - W[_VALS + 1, j]
         z = W[_WZ, j] - W[_VALS + 2, j]
@@ -520,15 +520,15 @@ def _rail_vector(W, j, q, camera_side):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _guess(W, A, nominal, camera_side):
+def _guess(W, A, nominal, camera):
     """A first Newton step of every point's crossing, the rail's rotation taken to first
     order: ``R w = w + eps x w`` (a start for the exact passes of :func:`_newton`,
     which alone decide when a point is solved; this step's error only changes how
     many of them it takes). Rows ``_VALS`` and ``_DERS`` hold the profiles at ``W[_Q]``.
-    Branch-free in ``camera_side`` (by factors of 0 and 1): one loop to compile, not two."""
+    Branch-free in which body rides (by factors of 0 and 1)."""
     inv_nominal = 1.0 / nominal
     a00, a01, a02, a03 = A[0, 0], A[0, 1], A[0, 2], A[0, 3]
-    cs = 1.0 if camera_side else 0.0
+    cs = 0.0 if camera is None else 1.0
     sign, object_rides = 1.0 - 2.0 * cs, 1.0 - cs
     for j in range(W.shape[1]):
         q = W[_Q, j]
@@ -551,7 +551,7 @@ def _guess(W, A, nominal, camera_side):
 
 
 @nb.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
+def _newton(W, A, nominal, curvature, rho, sa, sb, camera, last):
     """One Newton step, with the exact derivative, of every unsolved point's crossing.
 
     Near the root a point's camera x is rounding noise of terms up to its ``size``
@@ -575,7 +575,7 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
     a20, a21, a22, a23 = A[2, 0], A[2, 1], A[2, 2], A[2, 3]
     for j in range(W.shape[1]):
         q = W[_Q, j]
-        x, y, z, dx, dy, dz = _rail_vector(W, j, q, camera_side)
+        x, y, z, dx, dy, dz = _rail_vector(W, j, q, camera)
         f = a00 * x + a01 * y + a02 * z + a03
         slope = a00 * dx + a01 * dy + a02 * dz
         exact = slope * inv_nominal > 0.25  # else nearly flat or reversed: the nominal slope
@@ -598,7 +598,7 @@ def _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last):
 
 
 @nb.njit(**_HELPER)
-def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, first, bracket):
+def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera, last, first, bracket):
     """:func:`_newton` for the points still unsolved after :data:`FAST_PASSES`, safeguarded.
 
     There the profile has flattened camera x along the rail (or reversed it), and the
@@ -625,7 +625,7 @@ def _newton_bracketed(W, A, nominal, curvature, rho, sa, sb, camera_side, last, 
         if W[_QF, j] == W[_QF, j]:  # solved (not NaN); np.isnan would cost compilation
             continue
         q = W[_Q, j]
-        x, y, z, dx, dy, dz = _rail_vector(W, j, q, camera_side)
+        x, y, z, dx, dy, dz = _rail_vector(W, j, q, camera)
         f = A[0, 0] * x + A[0, 1] * y + A[0, 2] * z + A[0, 3]
         slope = A[0, 0] * dx + A[0, 1] * dy + A[0, 2] * dz
         if f * inv_nominal < 0.0:  # camera x rises with q nominally: the crossing is above
@@ -752,8 +752,9 @@ def series_and_curvature(rail):
 
 @nb.njit(**{**_HELPER, "fastmath": {"contract"}})
 def _profile_machine(
-    i, e, chain, img, rail, anchor, trig, other, rho, passes, W, static, poly, w8, ox, oy, bracketed
-):
+    i, e, chain, img, rail, anchor, trig, other, rho, passes, W, static, poly, w8, ox, oy,
+    bracketed, camera,
+):  # fmt: skip
     """Image errors ``ox``, ``oy`` (m,) of machine ``i`` with rail errors along the travel.
 
     Each point's crossing by Newton's method with the exact derivative, from its
@@ -774,8 +775,7 @@ def _profile_machine(
     px, py, m, P = img.px, img.py, img.px.shape[0], rail.kinds.shape[0]
     _split(e, chain.offsets, chain.n_object, chain.rail, w8, False)
     A, B = w8[6], w8[7]
-    camera_side = chain.rail >= chain.n_object
-    nominal = -A[0, 0] if camera_side else A[0, 0]
+    nominal = A[0, 0] if camera is None else -A[0, 0]
     for p in range(P):
         if rail.kinds[p] == 1:  # sin and cos of k anchor + phase, by the angle-sum rule
             phase = rail.coef[rail.coef_start[p] + 1, i]
@@ -805,16 +805,16 @@ def _profile_machine(
         _evaluate(W, i, rail, static, poly, other, it <= 0, it < 0)
         last = it == passes - 1
         if it < 0:
-            _guess(W, A, nominal, camera_side)
+            _guess(W, A, nominal, camera)
             continue
         if bracketed is None:  # pruned at compile time: no bracketed passes compiled in
-            left = _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, False)
+            left = _newton(W, A, nominal, curvature, rho, sa, sb, camera, False)
         elif it < FAST_PASSES:
-            left = _newton(W, A, nominal, curvature, rho, sa, sb, camera_side, last)
+            left = _newton(W, A, nominal, curvature, rho, sa, sb, camera, last)
         else:
             first, bracket = it == FAST_PASSES, _PER + 2 * P
             left = _newton_bracketed(
-                W, A, nominal, curvature, rho, sa, sb, camera_side, last, first, bracket
+                W, A, nominal, curvature, rho, sa, sb, camera, last, first, bracket
             )
         if left == 0:
             break
@@ -829,8 +829,9 @@ def _profile_machine(
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def profile_image_error(
-    errors, chain, img, rail, passes, start, stop, out_x, out_y, unsolved, bracketed=None
-):
+    errors, chain, img, rail, passes, start, stop, out_x, out_y, unsolved, bracketed=None,
+    camera=None,
+):  # fmt: skip
     """Exact image error of machines ``start ... stop - 1`` with rail errors along the travel.
 
     The crossing by Newton's method with the exact derivative of the rail's errors
@@ -865,6 +866,10 @@ def profile_image_error(
         (:func:`_newton_bracketed`) after the same first ones: the same bits as one run
         would give. A second compilation of the machine's function, made only when a
         study first needs it, so that a first run compiles no bracketed passes.
+    camera : None or True
+        None: the object rides the rail; True: the camera does (``chain.rail >=
+        chain.n_object``). A type rather than a flag, like ``bracketed``: each
+        geometry compiles its own machine's function, with only its own rotations.
     """
     m, P = img.px.shape[0], rail.kinds.shape[0]
     other = np.zeros(6, dtype=np.bool_)
@@ -907,4 +912,5 @@ def profile_image_error(
             out_x[i],
             out_y[i],
             bracketed,
+            camera,
         )
