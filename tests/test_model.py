@@ -627,3 +627,23 @@ def test_the_first_order_step_leaves_one_exact_pass(paper, spec):
     one, many = _one_exact_pass(model, static, paper.field_mm, rail)
     assert not np.isnan(one).any()
     np.testing.assert_array_equal(one, many)
+
+
+def test_a_steep_series_is_solved_by_the_vectorised_passes():
+    """delta x = a s^3 with slopes over 0.5 at the outer points (see the brentq test
+    above): Newton's method with the series' exact derivative converges quadratically,
+    so every point is solved within the vectorised passes, none left for the bracketed
+    ones (a derivative off by the travel's scale converged by a few per cent a pass)."""
+    from tolalloc.model.profiles import RailProfiles
+
+    model = ErrorModel(as_chain(LONG_OBJECT), CAMERA)
+    rng = np.random.default_rng(15)
+    n, S, cols = 3, len(model.sources), model._rail_columns
+    static = random_errors(rng, n, S, 0.02, 2e-4)
+    static[:, cols] = 0.0
+    rail = RailProfiles(n, (-40.0, 40.0))
+    a = np.array([3.0, 2.0, -0.3])
+    rail.add_polynomial(0, np.array([0.0 * a, 0.6 * a, 0.0 * a, 0.4 * a]))
+    rail.add_polynomial(4, rng.normal(size=(3, n)) * 1e-3)  # and a pitch, degree 2
+    _, many = _one_exact_pass(model, static, POINTS, rail)
+    assert not np.isnan(many).any()

@@ -13,10 +13,12 @@ kernel (``python -m tolalloc.bench`` measures both against a matrix product).
 With rail errors that vary along the travel (:func:`profile_image_error`) the
 crossing is solved by Newton's method with the exact derivative: the profiles'
 derivatives in closed form (series, sines, tables' slopes) and forward-mode
-differentiation through the rail's rotations. The last step is taken to first
-order into the camera y and z as well, so a point stops as soon as a bound on
-the error left after that step is below its own tolerance: two evaluations of
-the rail on the paper's, where the earlier kernel needed three or four.
+differentiation through the rail's rotations. It starts with a step on a
+first-order model of the rail (:func:`_guess`), which decides nothing; the last
+exact step is taken to first order into the camera y and z as well, so a point
+stops as soon as a bound on the error left after that step is below its own
+tolerance: one exact evaluation of the rail on the paper's (two without the
+first-order step; the earliest kernel needed three or four).
 """
 
 from __future__ import annotations
