@@ -23,10 +23,19 @@ first-order step; the earliest kernel needed three or four).
 
 from __future__ import annotations
 
-import numba as nb
-import numpy as np
+import os
 
-from tolalloc.model.kernel_inputs import S_MARGIN, SERIES_BOUND
+# OpenMP, numba's threading layer here, keeps its threads spinning after each parallel
+# region unless told otherwise; right after a closed-form call they took the cores from
+# the threads that run the profile kernel (12.7 against 11.1 ms for 10^4 machines on two
+# threads, the closed form unchanged at 2.3 ms). Read when OpenMP loads, at the first
+# parallel kernel; a setting of the user's wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+import numba as nb  # noqa: E402
+import numpy as np  # noqa: E402
+
+from tolalloc.model.kernel_inputs import S_MARGIN, SERIES_BOUND  # noqa: E402
 
 #: The options of every helper the kernels call, all of them set. numba hands a
 #: caller's ``fastmath`` and ``error_model`` on to a helper that leaves them unset,
