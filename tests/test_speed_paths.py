@@ -279,7 +279,7 @@ def test_an_error_in_the_calling_threads_range_waits_for_the_helpers(monkeypatch
     machines = space.map(np.random.default_rng(5).random((200, space.dimension)))
     caller, ended = threading.get_ident(), []
 
-    def kernel(errors, chain, img, rail, passes, start, stop, out_x, out_y, unsolved):
+    def kernel(errors, chain, img, rail, passes, start, stop, out_x, out_y, unsolved, *flags):
         if threading.get_ident() == caller:
             raise RuntimeError("range failed")
         time.sleep(0.3)
