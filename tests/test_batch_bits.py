@@ -62,3 +62,26 @@ def test_an_importance_weight_alone_is_its_weight_in_a_batch(paper):
     batch = q.log_ratio(z)
     for rows in SLICES:
         np.testing.assert_array_equal(batch[rows], q.log_ratio(z[rows]))
+
+
+def test_a_product_by_rows_does_not_depend_on_the_operands_layout():
+    """einsum sums in the order of its operands' layout: a Fortran-ordered view (as a
+    reshape of one target point's errors is in a block of many machines) got other bits."""
+    from tolalloc.analysis.products import by_rows
+
+    rng = np.random.default_rng(0)
+    X, B = rng.normal(size=(50, 7)), rng.normal(size=(7, 3))
+    want = by_rows(X, B)
+    np.testing.assert_array_equal(by_rows(np.asfortranarray(X), B), want)
+    np.testing.assert_array_equal(by_rows(X, np.asfortranarray(B)), want)
+    # One target value per direction, three unknowns: the reshape is a view.
+    solve = np.linalg.lstsq(rng.normal(size=(2, 3)), np.eye(2), rcond=None)[0]
+    apply = rng.normal(size=(5, 3))
+    e = rng.normal(size=(2, 300, 1))
+
+    def residual(e):
+        return by_rows(by_rows(np.moveaxis(e, 0, 1).reshape(e.shape[1], 2), solve.T), apply.T)
+
+    batch = residual(e)
+    for rows in SLICES:
+        np.testing.assert_array_equal(batch[rows], residual(e[:, rows]))

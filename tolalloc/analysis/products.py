@@ -15,6 +15,8 @@ def by_rows(X, B) -> np.ndarray:
     alone in its block (the last block of a run, or a block ``evaluate`` sized to
     its memory) than in a larger one. numpy's einsum without optimisation sums
     each element's products in one loop, the same for every row (measured 1.2x to
-    3x the time of BLAS on these shapes).
+    3x the time of BLAS on these shapes), given C-ordered operands: its order of
+    summation follows their layout, and a reshaped view is Fortran-ordered in a
+    block of many machines but not in a block of one.
     """
-    return np.einsum("nk,kr->nr", X, B)
+    return np.einsum("nk,kr->nr", np.ascontiguousarray(X), np.ascontiguousarray(B))
