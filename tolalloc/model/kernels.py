@@ -750,7 +750,9 @@ def _machine_curvature(rail, i, static, poly):
 def series_and_curvature(rail):
     """Every machine's merged series (n, 6, D + 1) and curvature bound (n, 2) as the
     profile kernel computes them, machine by machine (:func:`_machine_series`,
-    :func:`_machine_curvature`): for tests and inspection."""
+    :func:`_machine_curvature`): for tests and inspection. From ``rail.constant`` alone:
+    the kernel adds the rail joint's entries of each error vector to it (:func:`_static`),
+    so to match a kernel run pack the rail with them, ``packed(extra=errors[:, cols])``."""
     n = rail.constant.shape[0]
     poly = np.empty((n, 6, _series_length(rail)))
     curvature = np.empty((n, 2))
