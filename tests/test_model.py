@@ -253,8 +253,10 @@ def test_profile_kernel_beyond_the_travel(paper):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
 
 
-def test_profile_kernel_on_a_steep_series_far_beyond_its_travel():
-    """A slope far from the nominal one: Newton's exact derivative still converges (brentq)."""
+def _steep_series_machines():
+    """Three machines of LONG_OBJECT with delta x = a s^3 over an 80 mm travel: tens of mm
+    at the outer points, slopes over 0.5 there, where the earlier kernel took the nominal
+    slope and had not converged. Returns the model, static errors, rail and the rng."""
     from tolalloc.model.profiles import RailProfiles
 
     model = ErrorModel(as_chain(LONG_OBJECT), CAMERA)
@@ -262,13 +264,16 @@ def test_profile_kernel_on_a_steep_series_far_beyond_its_travel():
     n, S, cols = 3, len(model.sources), model._rail_columns
     static = random_errors(rng, n, S, 0.02, 2e-4)
     static[:, cols] = 0.0
-    # delta x = a s^3 over an 80 mm travel: tens of mm at the outer points, slopes over 0.5
-    # there, where the earlier kernel took the nominal slope and had not converged.
     rail = RailProfiles(n, (-40.0, 40.0))
     a = np.array([3.0, 2.0, -0.3])
-    rail.add_polynomial(
-        0, np.array([0.0 * a, 0.6 * a, 0.0 * a, 0.4 * a])
-    )  # s^3 = (3 P1 + 2 P3) / 5
+    rail.add_polynomial(0, np.array([0.0 * a, 0.6 * a, 0.0 * a, 0.4 * a]))  # (3 P1 + 2 P3) / 5
+    return model, static, rail, rng
+
+
+def test_profile_kernel_on_a_steep_series_far_beyond_its_travel():
+    """A slope far from the nominal one: Newton's exact derivative still converges (brentq)."""
+    model, static, rail, _ = _steep_series_machines()
+    n, S, cols = len(static), len(model.sources), model._rail_columns
     ex, ey = model.image_error(static, POINTS, rail)
     for i in range(n):
 
@@ -599,7 +604,7 @@ def _one_exact_pass(model, static, points, rail):
         out = np.empty((2, n, m))
         unsolved = np.zeros(n, dtype=np.bool_)
         packed = rail.packed()
-        camera = True if frames.rail >= frames.n_object else None
+        camera = kernels.riding_camera(frames)
         kernels.profile_image_error(
             errors, frames, imaging, packed, passes, 0, n, *out, unsolved, None, camera
         )
@@ -634,16 +639,7 @@ def test_a_steep_series_is_solved_by_the_vectorised_passes():
     above): Newton's method with the series' exact derivative converges quadratically,
     so every point is solved within the vectorised passes, none left for the bracketed
     ones (a derivative off by the travel's scale converged by a few per cent a pass)."""
-    from tolalloc.model.profiles import RailProfiles
-
-    model = ErrorModel(as_chain(LONG_OBJECT), CAMERA)
-    rng = np.random.default_rng(15)
-    n, S, cols = 3, len(model.sources), model._rail_columns
-    static = random_errors(rng, n, S, 0.02, 2e-4)
-    static[:, cols] = 0.0
-    rail = RailProfiles(n, (-40.0, 40.0))
-    a = np.array([3.0, 2.0, -0.3])
-    rail.add_polynomial(0, np.array([0.0 * a, 0.6 * a, 0.0 * a, 0.4 * a]))
-    rail.add_polynomial(4, rng.normal(size=(3, n)) * 1e-3)  # and a pitch, degree 2
+    model, static, rail, rng = _steep_series_machines()
+    rail.add_polynomial(4, rng.normal(size=(3, len(static))) * 1e-3)  # and a pitch, degree 2
     _, many = _one_exact_pass(model, static, POINTS, rail)
     assert not np.isnan(many).any()

@@ -189,7 +189,7 @@ class ErrorModel:
             )
         packed = rail.packed()  # the kernel adds the rail's static errors from errors
         frames, imaging = self._kernel_inputs(points, x_ideal, y_ideal)
-        camera = True if frames.rail >= frames.n_object else None  # a type: one compiled each
+        camera = kernels.riding_camera(frames)
         n, m = errors.shape[0], len(imaging.px)
         out_x, out_y = (np.empty((n, m)), np.empty((n, m))) if out is None else out
 

@@ -46,6 +46,12 @@ from tolalloc.model.kernel_inputs import S_MARGIN, SERIES_BOUND  # noqa: E402
 _HELPER = {"cache": True, "nogil": True, "fastmath": False, "error_model": "numpy", "_nrt": False}
 
 
+def riding_camera(chain):
+    """``camera`` of :func:`profile_image_error` for ``chain`` (ChainFrames): True where the
+    camera rides the rail, None where the object does (a type: one compilation each)."""
+    return True if chain.rail >= chain.n_object else None
+
+
 def threads() -> int:
     """Threads numba would use (``NUMBA_NUM_THREADS``, :func:`numba.set_num_threads`)."""
     return nb.get_num_threads()
