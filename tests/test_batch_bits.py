@@ -70,10 +70,11 @@ def test_a_product_by_rows_does_not_depend_on_the_operands_layout():
     from tolalloc.analysis.products import by_rows
 
     rng = np.random.default_rng(0)
-    X, B = rng.normal(size=(50, 7)), rng.normal(size=(7, 3))
-    want = by_rows(X, B)
-    np.testing.assert_array_equal(by_rows(np.asfortranarray(X), B), want)
-    np.testing.assert_array_equal(by_rows(X, np.asfortranarray(B)), want)
+    for r in (1, 3):  # one output column, as a one-parameter fit has, and several
+        X, B = rng.normal(size=(50, 7)), rng.normal(size=(7, r))
+        want = by_rows(X, B)
+        np.testing.assert_array_equal(by_rows(np.asfortranarray(X), B), want)
+        np.testing.assert_array_equal(by_rows(X, np.asfortranarray(B)), want)
     # One target value per direction, three unknowns: the reshape is a view.
     solve = np.linalg.lstsq(rng.normal(size=(2, 3)), np.eye(2), rcond=None)[0]
     apply = rng.normal(size=(5, 3))
